@@ -1,0 +1,412 @@
+"""Immutable configuration objects and the strict TOML preset loader.
+
+Every number the pipeline uses lives in one of the frozen dataclasses below and is
+bound from a preset file in ``presets/`` (one TOML table per dataclass). Each field
+carries its unit, its allowed range and a one-line description in its metadata; the
+loader rejects unknown keys, wrong types and out-of-range values with a
+:class:`PresetError` that names the key (``trajectory.pieces``) and the allowed range.
+
+Defaults are the paper's setup (Böhm et al., ICRA 2022, Sec. IV) and the AscTec
+Hummingbird of RotorS; values the paper leaves open are marked "default" in their
+description and documented in the README.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
+"""Presets shipped with the repository (``presets/*.toml``)."""
+
+MODEL_VERSION = "cop-model-1"
+"""Bumped whenever a change to the numerics changes results; part of every cache key."""
+
+
+class PresetError(ValueError):
+    """A preset (or a value set on the command line / in the UI) is invalid."""
+
+
+def _f(default, lo=None, hi=None, unit="", doc="", choices=None, length=None):
+    """A dataclass field with its allowed range, unit and description."""
+    meta = {"lo": lo, "hi": hi, "unit": unit, "doc": doc, "choices": choices, "length": length}
+    if isinstance(default, list | tuple):
+        return field(default_factory=lambda: tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """AscTec Hummingbird (RotorS description files); brief Sec. 2."""
+
+    mass_kg: float = _f(0.716, 0.05, 50.0, "kg", "total mass (body 0.68 + 4 rotors x 0.009)")
+    inertia_kg_m2: tuple[float, ...] = _f(
+        [0.007, 0.007, 0.012], 1e-5, 10.0, "kg m^2", "diagonal of the inertia J", length=3
+    )
+    arm_length_m: float = _f(0.17, 0.01, 2.0, "m", "rotor arm length l")
+    kf: float = _f(3.375e-4, 1e-7, 1e-1, "N/(rev/s)^2", "nominal rotor thrust coefficient")
+    km: float = _f(0.016, 1e-4, 1.0, "m", "nominal drag-moment coefficient (yaw torque = km x thrust)")
+    rotor_speed_min_rev_s: float = _f(0.0, 0.0, 500.0, "rev/s", "minimum rotor speed")
+    rotor_speed_max_rev_s: float = _f(133.4, 1.0, 1000.0, "rev/s", "maximum rotor speed (838 rad/s)")
+    gravity_m_s2: float = _f(9.81, 0.0, 30.0, "m/s^2", "gravitational acceleration")
+
+    @property
+    def p_nominal(self) -> np.ndarray:
+        """(2,) nominal parameters (kf, km)."""
+        return np.array([self.kf, self.km])
+
+    @property
+    def u_max(self) -> float:
+        """Upper bound of the input u_i = omega_i^2, (rev/s)^2."""
+        return self.rotor_speed_max_rev_s**2
+
+    @property
+    def u_min(self) -> float:
+        """Lower bound of the input u_i = omega_i^2, (rev/s)^2."""
+        return self.rotor_speed_min_rev_s**2
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Lee et al. (2010) gains at force/torque level; brief Sec. 3."""
+
+    k_r: float = _f(6.0, 0.0, 1e3, "N/m", "position gain")
+    k_v: float = _f(4.7, 0.0, 1e3, "N s/m", "velocity gain")
+    k_i: float = _f(1.0, 0.0, 1e3, "N/(m s)", "position-integrator gain")
+    k_q: tuple[float, ...] = _f([2.0, 2.0, 0.5], 0.0, 1e3, "N m", "attitude gains", length=3)
+    k_omega: tuple[float, ...] = _f([0.4, 0.4, 0.3], 0.0, 1e3, "N m s", "angular-rate gains", length=3)
+
+
+@dataclass(frozen=True)
+class TrajectorySetup:
+    """Piecewise Bézier trajectory from hover at ``start`` to ``target`` (paper Sec. II-C, IV-A)."""
+
+    duration_s: float = _f(20.0, 0.5, 600.0, "s", "trajectory duration T")
+    pieces: int = _f(5, 1, 20, "", "number of Bézier pieces n")
+    n_jc: int = _f(3, 2, 4, "", "joining conditions per way-point (3: quintic, C^2)")
+    start: tuple[float, ...] = _f([0.0, 0.0, 0.0, 0.0], -1e3, 1e3, "m, rad", "start x, y, z, yaw (hover)", length=4)
+    target: tuple[float, ...] | None = _f(
+        None, -1e3, 1e3, "m, rad", "target x, y, z, yaw; omit for a seeded random target", length=4
+    )
+    target_seed: int = _f(0, 0, 2**31 - 1, "", "seed of the random target (paper: U(2,5), U(2,5), U(-0.5,1))")
+    target_low: tuple[float, ...] = _f([2.0, 2.0, -0.5], -1e3, 1e3, "m", "random target lower corner", length=3)
+    target_high: tuple[float, ...] = _f([5.0, 5.0, 1.0], -1e3, 1e3, "m", "random target upper corner", length=3)
+    box_position_low: tuple[float, ...] = _f(
+        [-1.0, -1.0, -1.5, -math.pi],
+        -1e4,
+        1e4,
+        "m, rad",
+        "admissible box A: interior way-point x, y, z, yaw low",
+        length=4,
+    )
+    box_position_high: tuple[float, ...] = _f(
+        [6.0, 6.0, 2.5, math.pi],
+        -1e4,
+        1e4,
+        "m, rad",
+        "admissible box A: interior way-point x, y, z, yaw high",
+        length=4,
+    )
+    box_velocity: tuple[float, ...] = _f(
+        [1.5, 1.5, 1.0, 1.0], 0.0, 1e3, "m/s, rad/s", "admissible box A: |first derivative| of x, y, z, yaw", length=4
+    )
+    box_acceleration: tuple[float, ...] = _f(
+        [1.5, 1.5, 1.0, 1.0],
+        0.0,
+        1e3,
+        "m/s^2, rad/s^2",
+        "admissible box A: |second derivative| of x, y, z, yaw",
+        length=4,
+    )
+    box_jerk: tuple[float, ...] = _f(
+        [2.0, 2.0, 2.0, 2.0],
+        0.0,
+        1e3,
+        "m/s^3, rad/s^3",
+        "admissible box A: |third derivative| (n_jc = 4 only)",
+        length=4,
+    )
+    end_tolerance_m: float = _f(0.01, 1e-5, 1.0, "m", "nominal flight must end within this distance of the target")
+    end_offset_bound_m: float = _f(0.5, 0.0, 10.0, "m", "bound on the final way-point correction (preconditioning)")
+
+    def resolved_target(self) -> np.ndarray:
+        """(4,) target x, y, z [m] and yaw [rad]; the seeded random target when none is given."""
+        if self.target is not None:
+            return np.asarray(self.target, dtype=float)
+        rng = np.random.default_rng(self.target_seed)
+        xyz = rng.uniform(self.target_low, self.target_high)
+        return np.array([*xyz, 0.0])
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Admissible box of one interior way-point, each (4, n_jc): dims x, y, z, yaw by derivative order."""
+        rates = [self.box_velocity, self.box_acceleration, self.box_jerk]
+        high = np.column_stack([self.box_position_high, *rates[: self.n_jc - 1]])
+        low = np.column_stack([self.box_position_low, *[-np.asarray(r) for r in rates[: self.n_jc - 1]]])
+        return low, high
+
+
+@dataclass(frozen=True)
+class IntegratorConfig:
+    """Fixed-step RK4 for the closed loop and its sensitivities."""
+
+    dt_s: float = _f(0.01, 1e-4, 0.05, "s", "RK4 step (stable up to about 0.05 s with the default gains)")
+
+
+@dataclass(frozen=True)
+class MetricOptions:
+    """Options of F_Pi, F_Theta and F_E2LOG (paper Eqs. u_pi, u_theta, u_e2log; brief Sec. 5)."""
+
+    sensitivity_scaling: str = _f(
+        "relative", doc="'relative' (columns x p_c, default, a deviation) or 'raw' (paper)", choices=("relative", "raw")
+    )
+    e2log_window_s: float = _f(0.1, 1e-3, 10.0, "s", "E2LOG window H = Delta t")
+    e2log_order: int = _f(4, 0, 6, "", "Lie-derivative order eta")
+    e2log_variant: str = _f(
+        "block", doc="'block': parameter block of W_O; 'schur': other states marginalised", choices=("block", "schur")
+    )
+    e2log_scaling: str = _f("relative", doc="'relative' (columns x p_c) or 'raw'", choices=("relative", "raw"))
+    position_noise_m: float = _f(0.01, 1e-6, 10.0, "m", "position sensor std (default)")
+    accel_noise_m_s2: float = _f(0.05, 1e-6, 10.0, "m/s^2", "accelerometer std (default)")
+    gyro_noise_rad_s: float = _f(0.005, 1e-6, 10.0, "rad/s", "gyroscope std (default)")
+
+
+@dataclass(frozen=True)
+class PlanningOptions:
+    """Optimiser settings of the COP pipeline (paper Sec. III-C; brief Sec. 6-7)."""
+
+    optimizer: str = _f(
+        "gradient",
+        doc="'gradient' (NLopt LD_SLSQP, exact gradients) or 'cobyla' (paper)",
+        choices=("gradient", "cobyla"),
+    )
+    rho: float = _f(1e-4, 1e-4, 1e-2, "", "augmentation rho of the Tchebycheff utility")
+    rho_normalised: bool = _f(False, doc="scale the rho-sum by lambda_j (the paper does not)")
+    max_evals: int = _f(200, 1, 100000, "", "objective evaluations per optimisation")
+    max_time_s: float = _f(60.0, 0.1, 86400.0, "s", "wall-time limit per optimisation")
+    precondition_max_evals: int = _f(60, 1, 100000, "", "evaluations of the rotor-limit preconditioning")
+    xtol_rel: float = _f(1e-6, 0.0, 1.0, "", "relative step tolerance")
+    ftol_rel: float = _f(1e-7, 0.0, 1.0, "", "relative cost tolerance")
+    rotor_margin: float = _f(0.02, 0.0, 0.5, "", "rotor-limit constraint margin (fraction of the range)")
+    constraint_sharpness: float = _f(200.0, 1.0, 1e4, "", "Kreisselmeier-Steinhauser aggregation sharpness")
+    seed: int = _f(0, 0, 2**31 - 1, "", "seed of the random initial way-points")
+
+
+@dataclass(frozen=True)
+class EstimationOptions:
+    """EKF evaluation (paper Sec. IV-B, estimation error); noise values are defaults."""
+
+    runs: int = _f(10, 1, 1000, "", "EKF runs per trajectory")
+    initial_spread: float = _f(0.3, 0.0, 0.9, "", "initial kf, km guesses truth x (1 + U(-s, s))")
+    rate_hz: float = _f(100.0, 1.0, 1000.0, "Hz", "IMU / position / EKF rate")
+    rotor_noise_rev_s: float = _f(0.5, 0.0, 50.0, "rev/s", "std of the measured rotor speeds")
+    iterations: int = _f(1, 1, 10, "", "EKF update iterations (1: EKF, >1: iterated EKF)")
+    seed: int = _f(1, 0, 2**31 - 1, "", "seed of the estimation runs")
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """Monte-Carlo tracking evaluation (paper Sec. IV-B, Fig. 4)."""
+
+    flights: int = _f(30, 1, 10000, "", "perturbed flights per trajectory and level")
+    levels: tuple[float, ...] = _f([0.01, 0.05], 0.0, 0.5, "", "relative perturbation levels sigma")
+    distribution: str = _f("uniform", doc="'uniform' U(-s, s) or 'normal' N(0, s)", choices=("uniform", "normal"))
+    seed: int = _f(2, 0, 2**31 - 1, "", "seed of the perturbations")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A whole problem: one TOML file in ``presets/``."""
+
+    name: str
+    description: str = ""
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    controller: ControllerGains = field(default_factory=ControllerGains)
+    trajectory: TrajectorySetup = field(default_factory=TrajectorySetup)
+    integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
+    metrics: MetricOptions = field(default_factory=MetricOptions)
+    planning: PlanningOptions = field(default_factory=PlanningOptions)
+    estimation: EstimationOptions = field(default_factory=EstimationOptions)
+    evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
+
+    @property
+    def steps(self) -> int:
+        """Number of RK4 steps N = T / dt."""
+        return int(round(self.trajectory.duration_s / self.integrator.dt_s))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def problem_key(self) -> str:
+        """Content hash of everything that changes planning results, plus the model version."""
+        d = self.to_dict()
+        for k in ("name", "description", "estimation", "evaluation"):
+            d.pop(k)
+        d["trajectory"]["target"] = [float(v) for v in self.trajectory.resolved_target()]
+        blob = json.dumps([MODEL_VERSION, d], sort_keys=True, default=float)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def with_changes(self, **sections: Mapping[str, Any]) -> Preset:
+        """A copy with some fields of some sections replaced, validated like a preset file."""
+        d = self.to_dict()
+        for section, values in sections.items():
+            if section not in d or not isinstance(d[section], dict):
+                raise PresetError(f"unknown section '{section}'")
+            d[section].update(values)
+        return preset_from_dict(d)
+
+
+_SECTIONS = {
+    "vehicle": VehicleParams,
+    "controller": ControllerGains,
+    "trajectory": TrajectorySetup,
+    "integrator": IntegratorConfig,
+    "metrics": MetricOptions,
+    "planning": PlanningOptions,
+    "estimation": EstimationOptions,
+    "evaluation": EvaluationOptions,
+}
+
+
+def describe_range(f: dataclasses.Field) -> str:
+    """Human-readable allowed values of a field, for error messages and docs."""
+    m = f.metadata
+    if m.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in m["choices"])
+    lo, hi = m.get("lo"), m.get("hi")
+    unit = f" {m['unit']}" if m.get("unit") else ""
+    if lo is None and hi is None:
+        return "any value"
+    return f"[{lo:g}, {hi:g}]{unit}"
+
+
+def _check_number(key: str, value: Any, f: dataclasses.Field, integer: bool) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise PresetError(f"{key}: expected a number in {describe_range(f)}, got {value!r}")
+    if integer and not float(value).is_integer():
+        raise PresetError(f"{key}: expected an integer in {describe_range(f)}, got {value!r}")
+    lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+    if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise PresetError(f"{key}: {value!r} is outside the allowed range {describe_range(f)}")
+    return int(value) if integer else float(value)
+
+
+def _build_section(cls: type, values: Mapping[str, Any], prefix: str):
+    if not isinstance(values, Mapping):
+        raise PresetError(f"{prefix}: expected a table, got {values!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise PresetError(f"{prefix}.{unknown[0]}: unknown key; allowed keys: {', '.join(fields)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in values.items():
+        f, key, hint = fields[name], f"{prefix}.{name}", hints[name]
+        if value is None and type(None) in typing.get_args(hint):
+            kwargs[name] = None
+        elif hint is bool:
+            if not isinstance(value, bool):
+                raise PresetError(f"{key}: expected true or false, got {value!r}")
+            kwargs[name] = value
+        elif hint is str:
+            choices = f.metadata.get("choices")
+            if not isinstance(value, str) or (choices and value not in choices):
+                raise PresetError(f"{key}: {value!r} is not allowed; expected {describe_range(f)}")
+            kwargs[name] = value
+        elif hint in (int, float):
+            kwargs[name] = _check_number(key, value, f, hint is int)
+        else:  # tuple of floats, possibly optional
+            if not isinstance(value, list | tuple):
+                raise PresetError(f"{key}: expected a list of numbers in {describe_range(f)}, got {value!r}")
+            n = f.metadata.get("length")
+            if n is not None and len(value) != n:
+                raise PresetError(f"{key}: expected {n} numbers, got {len(value)}")
+            if n is None and len(value) == 0:
+                raise PresetError(f"{key}: expected at least one number")
+            kwargs[name] = tuple(_check_number(f"{key}[{i}]", v, f, False) for i, v in enumerate(value))
+    return cls(**kwargs)
+
+
+def preset_from_dict(data: Mapping[str, Any]) -> Preset:
+    """Validate a parsed preset; raises :class:`PresetError` naming the offending key."""
+    if not isinstance(data, Mapping):
+        raise PresetError("preset: expected a table")
+    allowed = {"name", "description", *_SECTIONS}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise PresetError(f"{unknown[0]}: unknown key; allowed top-level keys: {', '.join(sorted(allowed))}")
+    name = data.get("name", "unnamed")
+    if not isinstance(name, str) or not name:
+        raise PresetError(f"name: expected a non-empty string, got {name!r}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise PresetError(f"description: expected a string, got {description!r}")
+    sections = {k: _build_section(cls, data.get(k, {}), k) for k, cls in _SECTIONS.items()}
+    preset = Preset(name=name, description=description, **sections)
+    _check_consistency(preset)
+    return preset
+
+
+def _check_consistency(p: Preset) -> None:
+    t, v = p.trajectory, p.vehicle
+    steps = t.duration_s / p.integrator.dt_s
+    if abs(steps - round(steps)) > 1e-6:
+        raise PresetError(f"integrator.dt_s: {p.integrator.dt_s} must divide trajectory.duration_s = {t.duration_s}")
+    if round(steps) % t.pieces:
+        raise PresetError("integrator.dt_s: the number of steps T/dt must be a multiple of trajectory.pieces")
+    win = p.metrics.e2log_window_s / p.integrator.dt_s
+    if abs(win - round(win)) > 1e-6 or round(steps) % round(win):
+        raise PresetError("metrics.e2log_window_s: must be a multiple of integrator.dt_s that divides the duration")
+    if v.rotor_speed_min_rev_s >= v.rotor_speed_max_rev_s:
+        raise PresetError("vehicle.rotor_speed_min_rev_s: must be below vehicle.rotor_speed_max_rev_s")
+    hover_u = v.mass_kg * v.gravity_m_s2 / (4 * v.kf)
+    if not v.u_min < hover_u < v.u_max:
+        raise PresetError(
+            f"vehicle.rotor_speed_max_rev_s: hover needs {math.sqrt(hover_u):.1f} rev/s, outside "
+            f"[{v.rotor_speed_min_rev_s}, {v.rotor_speed_max_rev_s}]"
+        )
+    lo, hi = t.box()
+    if np.any(lo > hi):
+        raise PresetError("trajectory.box_position_low: must not exceed trajectory.box_position_high")
+    check_target(p, t.resolved_target())
+
+
+def check_target(p: Preset, target: np.ndarray, name: str = "trajectory.target") -> None:
+    """Raise :class:`PresetError` if the target is outside the admissible box's position/yaw range."""
+    t = p.trajectory
+    lo, hi = np.asarray(t.box_position_low), np.asarray(t.box_position_high)
+    target = np.asarray(target, dtype=float)
+    if target.shape != (4,) or not np.all(np.isfinite(target)):
+        raise PresetError(f"{name}: expected 4 finite numbers x, y, z, yaw")
+    for i, axis in enumerate("x y z yaw".split()):
+        if not lo[i] <= target[i] <= hi[i]:
+            raise PresetError(f"{name}: {axis} = {target[i]:g} is outside the admissible box [{lo[i]:g}, {hi[i]:g}]")
+
+
+def available_presets() -> list[str]:
+    """Names of the presets shipped in ``presets/``."""
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def load_preset(name_or_path: str | Path) -> Preset:
+    """Load a preset by name (``presets/NAME.toml``) or path, with strict validation."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = PRESET_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        raise PresetError(f"preset: no preset '{name_or_path}'; available: {', '.join(available_presets())}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise PresetError(f"preset {path.name}: not valid TOML: {exc}") from None
+    data.setdefault("name", path.stem)
+    return preset_from_dict(data)

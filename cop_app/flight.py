@@ -1,0 +1,510 @@
+r"""Closed-loop flight with exact sensitivities, as compiled CasADi functions (paper Sec. III-A;
+brief Sec. 5 and 9).
+
+The closed loop :math:`\dot z = \phi(z, t, p)` with :math:`z = (x, \xi) \in \mathbb{R}^{16}`
+(plant at the true ``p``, Lee controller at the nominal ``p_c``) is integrated with fixed-step
+RK4, :math:`z_{k+1} = \Phi(z_k, t_k, p)`. The closed-loop state sensitivity (paper Eq. ``Pi``) is
+the exact derivative of that discrete scheme,
+
+.. math::
+    \Pi_{k+1} = \frac{\partial \Phi}{\partial z} \Pi_k + \frac{\partial \Phi}{\partial p}, \quad
+    \Pi_0 = 0, \qquad \Theta_k = \frac{\partial c}{\partial z}(z_k) \Pi_k
+
+(no :math:`\partial c/\partial p` term: the controller uses ``p_c``), which converges to the
+continuous sensitivity ODE of the brief as dt → 0. The objectives (paper Eqs. u_pi, u_theta):
+
+.. math::
+    F_\Pi = \int_0^T \|\Pi_r(t) D\|_F\,dt, \qquad F_\Theta = \int_0^T \|\Theta(t) D\|_F\,dt
+
+with the **position rows** ``Pi_r`` only, trapezoidal quadrature over the RK4 samples, and
+``D = diag(p_c)`` (relative sensitivities, the default; a documented deviation from the paper's
+raw units, where d r/d kf ≈ 1e4 would swamp d r/d km ≈ 1e-4) or ``D = I`` (``raw``).
+F_E2LOG (see :mod:`cop_app.observability`) sums the window Gramians at the nominal states.
+
+Decision vector (optimiser's ``z``): the interior way-points ``a`` (:class:`DecisionLayout`,
+48 numbers for the paper) followed by a 3-vector ``end_offset`` that moves the final way-point's
+position away from the target to compensate the tracking lag (paper Sec. III-C, preconditioning).
+
+Every function is built once per *structure* (vehicle, gains, T, pieces, n_jc, dt, metric
+options) and compiled to C; start and target are inputs, so a new target needs no rebuild.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import platformdirs
+
+from cop_app import observability
+from cop_app.bezier import DecisionLayout, PiecewiseBezier, control_points_from_waypoints
+from cop_app.config import MODEL_VERSION, Preset
+from cop_app.controller import NREF, lee_control
+from cop_app.model import NP, NU, NX, dynamics
+
+log = logging.getLogger(__name__)
+
+NZ = NX + 3
+"""Closed-loop state: plant (13) + position integrator (3)."""
+N_CONSTRAINTS = 4
+"""Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m)."""
+N_SEEDS = 3
+"""Seed rows of the compiled vector-Jacobian product (objective, rotor limit, end condition)."""
+
+
+def cache_dir() -> Path:
+    """Compiled-library cache: ``$COP_STUDIO_CACHE`` or the user cache directory."""
+    env = os.environ.get("COP_STUDIO_CACHE")
+    return Path(env) if env else platformdirs.user_cache_path("cop-studio") / "casadi"
+
+
+# ----------------------------------------------------------------------------- structure
+@dataclass(frozen=True)
+class FlightStructure:
+    """Sizes derived from a preset: steps, pieces, way-point layout."""
+
+    preset: Preset
+
+    @property
+    def n_steps(self) -> int:
+        return self.preset.steps
+
+    @property
+    def pieces(self) -> int:
+        return self.preset.trajectory.pieces
+
+    @property
+    def steps_per_piece(self) -> int:
+        return self.n_steps // self.pieces
+
+    @property
+    def dt(self) -> float:
+        return self.preset.integrator.dt_s
+
+    @property
+    def layout(self) -> DecisionLayout:
+        return DecisionLayout(pieces=self.pieces, n_jc=self.preset.trajectory.n_jc)
+
+    @property
+    def degree(self) -> int:
+        return 2 * self.preset.trajectory.n_jc - 1
+
+    @property
+    def n_dec(self) -> int:
+        """Optimiser variables: interior way-points + 3 end-offset entries."""
+        return self.layout.size + 3
+
+    @property
+    def window_steps(self) -> int:
+        return int(round(self.preset.metrics.e2log_window_s / self.dt))
+
+    @property
+    def n_windows(self) -> int:
+        return self.n_steps // self.window_steps
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(self.n_steps + 1) * self.dt
+
+    def structure_key(self) -> str:
+        """Hash of everything that changes the expression graph (not start/target)."""
+        p = self.preset
+        t = dataclasses.asdict(p.trajectory)
+        graph = {
+            "model": MODEL_VERSION,
+            "casadi": ca.__version__,
+            "vehicle": dataclasses.asdict(p.vehicle),
+            "controller": dataclasses.asdict(p.controller),
+            "trajectory": {k: t[k] for k in ("duration_s", "pieces", "n_jc")},
+            "integrator": dataclasses.asdict(p.integrator),
+            "metrics": dataclasses.asdict(p.metrics),
+            "constraints": [p.planning.rotor_margin, p.planning.constraint_sharpness],
+            "flights": p.evaluation.flights,
+            "functions": list(CompiledFlight._names),
+        }
+        return hashlib.sha256(json.dumps(graph, sort_keys=True).encode()).hexdigest()[:16]
+
+    def waypoints(self, z: np.ndarray, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """(n+1, 4, n_jc) way-points of an optimiser vector z = (a, end_offset)."""
+        final = np.asarray(target, float).copy()
+        final[:3] += z[self.layout.size :]
+        return self.layout.unpack(np.asarray(z[: self.layout.size], float), np.asarray(start, float), final)
+
+    def curve(self, z: np.ndarray, start: np.ndarray, target: np.ndarray) -> PiecewiseBezier:
+        """The reference trajectory of an optimiser vector."""
+        return PiecewiseBezier.from_waypoints(self.waypoints(z, start, target), self.preset.trajectory.duration_s)
+
+
+def _linear_operator(fn, n_in: int) -> np.ndarray:
+    """Matrix of a linear map R^n_in -> R^m by probing unit vectors."""
+    cols = [np.ravel(fn(np.eye(n_in)[i])) for i in range(n_in)]
+    return np.column_stack(cols)
+
+
+def _control_point_operator(s: FlightStructure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant matrices mapping (a, start, final) to stacked control points, (n*(d+1)*4, .)."""
+    T, n_jc, n = s.preset.trajectory.duration_s, s.preset.trajectory.n_jc, s.pieces
+    A_int, A_start, A_final = s.layout.waypoint_operator()
+    shape = (n + 1, 4, n_jc)
+    C = _linear_operator(lambda w: control_points_from_waypoints(w.reshape(shape), T), (n + 1) * 4 * n_jc)
+    return C @ A_int, C @ A_start, C @ A_final
+
+
+def _stage_basis(s: FlightStructure) -> np.ndarray:
+    """(3 stages * 3 orders * (d+1), steps_per_piece) Bernstein basis values with time derivatives.
+
+    Column j holds, for the RK4 stage times t_j, t_j + dt/2, t_j + dt of step j within a piece,
+    the weights of the d+1 control points for the position, velocity and acceleration.
+    """
+    d, h = s.degree, s.preset.trajectory.duration_s / s.pieces
+    local = np.arange(s.steps_per_piece) * s.dt
+    rows = []
+    for stage in (0.0, 0.5, 1.0):
+        tau = np.clip(local + stage * s.dt, 0.0, h)
+        for order in range(3):
+            weights = np.empty((d + 1, tau.size))
+            for j in range(d + 1):
+                cp = np.zeros((1, d + 1, 4))
+                cp[0, j, 0] = 1.0
+                weights[j] = PiecewiseBezier(control_points=cp, duration_s=h).evaluate(tau, order)[:, 0]
+            rows.append(weights)
+    return np.vstack(rows)
+
+
+# ----------------------------------------------------------------------------- symbolic steps
+def _reference(cp, basis, stage: int, d: int):
+    """(10,) reference at one RK4 stage from the piece's control points cp ((d+1)*4,)."""
+    P = ca.reshape(cp, 4, d + 1)  # column j: control point j (x, y, z, yaw)
+    vals = [P @ basis[(stage * 3 + k) * (d + 1) : (stage * 3 + k + 1) * (d + 1)] for k in range(3)]
+    return ca.vertcat(vals[0][0:3], vals[1][0:3], vals[2][0:3], vals[0][3])
+
+
+def _closed_loop(z, ref, p, p_c, preset: Preset):
+    x, xi = z[0:NX], z[NX:NZ]
+    u, xi_dot = lee_control(x, xi, ref, p_c, vehicle=preset.vehicle, gains=preset.controller)
+    return ca.vertcat(dynamics(x, u, p, vehicle=preset.vehicle), xi_dot), u
+
+
+def _rk4(z, refs, p, p_c, preset: Preset, dt: float):
+    k1, u = _closed_loop(z, refs[0], p, p_c, preset)
+    k2, _ = _closed_loop(z + dt / 2 * k1, refs[1], p, p_c, preset)
+    k3, _ = _closed_loop(z + dt / 2 * k2, refs[1], p, p_c, preset)
+    k4, _ = _closed_loop(z + dt * k3, refs[2], p, p_c, preset)
+    return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), u
+
+
+def _step_functions(s: FlightStructure) -> tuple[ca.Function, ca.Function]:
+    """SX step functions: with sensitivities (nominal planning) and without (Monte Carlo)."""
+    preset, d = s.preset, s.degree
+    z, S = ca.SX.sym("z", NZ), ca.SX.sym("S", NZ * NP)
+    cp, basis = ca.SX.sym("cp", (d + 1) * 4), ca.SX.sym("basis", 9 * (d + 1))
+    p, p_c = ca.SX.sym("p", NP), ca.SX.sym("p_c", NP)
+    refs = [_reference(cp, basis, k, d) for k in range(3)]
+    z_next, u = _rk4(z, refs, p, p_c, preset, s.dt)
+    Sm = ca.reshape(S, NZ, NP)
+    # forward-mode directional derivatives: [dPhi/dz, dPhi/dp] [S; I] without forming dPhi/dz
+    S_next = ca.jtimes(z_next, ca.vertcat(z, p), ca.vertcat(Sm, ca.DM.eye(NP)))
+    theta = ca.jtimes(u, z, Sm)
+    err = ca.norm_2(z[0:3] - refs[0][0:3])
+    sens = ca.Function(
+        "sens_step",
+        [z, S, cp, basis, p, p_c],
+        [z_next, ca.reshape(S_next, NZ * NP, 1), u, ca.reshape(theta, NU * NP, 1), refs[0]],
+    )
+    plain = ca.Function("plain_step", [z, cp, basis, p, p_c], [z_next, u, err])
+    return sens, plain
+
+
+def _final_reference(s: FlightStructure, cp_last):
+    """Reference at t = T (end of the last piece): the final control point, at rest."""
+    d = s.degree
+    P = ca.reshape(cp_last, 4, d + 1)
+    zero = ca.DM.zeros(3, 1)
+    return ca.vertcat(P[0:3, d], zero, zero, P[3, d])
+
+
+def _ks_max(g, beta: float):
+    """Kreisselmeier-Steinhauser smooth maximum (an upper bound of max g)."""
+    m = ca.mmax(g)
+    return m + ca.log(ca.sum1(ca.sum2(ca.exp(beta * (g - m))))) / beta
+
+
+@dataclass
+class SymbolicFlight:
+    """The MX graphs of one structure, before compilation."""
+
+    functions: dict[str, ca.Function]
+
+
+def build_symbolic(s: FlightStructure) -> SymbolicFlight:
+    """Build every MX function of a structure (see :class:`CompiledFlight` for signatures)."""
+    preset, d, n, N, spp = s.preset, s.degree, s.pieces, s.n_steps, s.steps_per_piece
+    sens_step, plain_step = _step_functions(s)
+    C_int, C_start, C_final = _control_point_operator(s)
+    basis_piece = _stage_basis(s)
+    basis_all = ca.DM(np.tile(basis_piece, (1, n)))
+    selector = ca.DM(np.kron(np.eye(n), np.ones((1, spp))))  # piece -> steps
+    p_nom = preset.vehicle.p_nominal
+    scale = ca.DM(np.diag(p_nom) if preset.metrics.sensitivity_scaling == "relative" else np.eye(NP))
+    v = preset.vehicle
+    u_max, u_min = v.u_max, v.u_min
+    u_range = u_max - u_min
+    margin, beta = preset.planning.rotor_margin, preset.planning.constraint_sharpness
+
+    dec = ca.MX.sym("dec", s.n_dec)
+    start, target = ca.MX.sym("start", 4), ca.MX.sym("target", 4)
+    p_plant = ca.MX.sym("p", NP)
+    a, offset = dec[: s.layout.size], dec[s.layout.size :]
+    final = target + ca.vertcat(offset, 0)
+    cps = C_int @ a + C_start @ start + C_final @ final  # (n*(d+1)*4,) piece-major
+    cp_pieces = ca.reshape(cps, (d + 1) * 4, n)
+    cp_steps = cp_pieces @ selector  # ((d+1)*4, N)
+    cp_last = cp_pieces[:, n - 1]
+    z0 = ca.vertcat(start[0:3], ca.DM.zeros(3, 1), ca.cos(start[3] / 2), 0, 0, ca.sin(start[3] / 2), ca.DM.zeros(6, 1))
+    pc_rep = ca.repmat(ca.DM(p_nom), 1, N)
+
+    def nominal_flight(p_vec):
+        fold = sens_step.mapaccum("sens_fold", N)
+        Z, Sa, U, TH, REF = fold(z0, ca.DM.zeros(NZ * NP, 1), cp_steps, basis_all, ca.repmat(p_vec, 1, N), pc_rep)
+        zN, SN = Z[:, N - 1], Sa[:, N - 1]
+        ref_T = _final_reference(s, cp_last)
+        # controller output and Theta at the final sample t = T
+        zs, Ss, rs = ca.MX.sym("zs", NZ), ca.MX.sym("Ss", NZ * NP), ca.MX.sym("rs", NREF)
+        uT_sym, _ = lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)
+        thT_sym = ca.jacobian(uT_sym, zs) @ ca.reshape(Ss, NZ, NP)
+        fT = ca.Function("final_u", [zs, Ss, rs], [uT_sym, ca.reshape(thT_sym, NU * NP, 1)])
+        uT, thT = fT(zN, SN, ref_T)
+        Z_all = ca.horzcat(z0, Z)
+        S_all = ca.horzcat(ca.DM.zeros(NZ * NP, 1), Sa)
+        U_all = ca.horzcat(U, uT)
+        TH_all = ca.horzcat(TH, thT)
+        REF_all = ca.horzcat(REF, ref_T)
+        return Z_all, S_all, U_all, TH_all, REF_all
+
+    def sens_norms(S_all, TH_all):
+        pi_n, th_n = [], []
+        # Frobenius norms column by column of the stacked sensitivities (vectorised in MX)
+        S3 = ca.vertcat(*[S_all[j * NZ : j * NZ + 3, :] * float(np.diag(scale.full())[j]) for j in range(NP)])
+        T4 = ca.vertcat(*[TH_all[j * NU : (j + 1) * NU, :] * float(np.diag(scale.full())[j]) for j in range(NP)])
+        pi_n = ca.sqrt(ca.sum1(S3**2) + 1e-30)
+        th_n = ca.sqrt(ca.sum1(T4**2) + 1e-30)
+        return pi_n, th_n
+
+    def trapz(row):
+        return s.dt * (ca.sum2(row) - 0.5 * (row[0] + row[row.shape[1] - 1]))
+
+    Z_all, S_all, U_all, TH_all, REF_all = nominal_flight(ca.DM(p_nom))
+    pi_n, th_n = sens_norms(S_all, TH_all)
+    F_pi, F_theta = trapz(pi_n), trapz(th_n)
+
+    # E2LOG: window Gramians at the nominal states, u held at the window start
+    w = s.window_steps
+    idx = list(range(0, N, w))
+    W_fn = observability.window_gramian_function(preset.vehicle, preset.metrics)
+    xk, uk, pk = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("p", NP)
+    Wk = W_fn(xk, uk, pk)
+    lam_k = observability.window_lambda_min(Wk, p_nom, preset.metrics)
+    # the block variant needs only the parameter block summed: SX drops everything else
+    block_only = preset.metrics.e2log_variant == "block"
+    W_out = Wk[NX:, NX:] if block_only else Wk
+    win = ca.Function("window", [xk, uk, pk], [W_out, lam_k])
+    win_map = win.map("window_map", "serial", len(idx), [2], [0])
+    W_sum, lam_windows = win_map(Z_all[0:NX, idx], U_all[:, idx], ca.DM(p_nom))
+    if block_only:
+        W_O = ca.MX(NX + NP, NX + NP)
+        W_O[NX:, NX:] = W_sum
+    else:
+        W_O = W_sum
+    F_e2log = observability.e2log_cost(W_O, p_nom, preset.metrics)
+    F = ca.vertcat(F_pi, F_theta, F_e2log)
+
+    g_hi = (U_all - u_max) / u_range + margin
+    g_lo = (u_min - U_all) / u_range + margin
+    g_rotor = _ks_max(ca.vertcat(g_hi, g_lo), beta)
+    g_end = Z_all[0:3, N] - target[0:3]
+    g = ca.vertcat(g_rotor, g_end)
+
+    fns = {}
+    fns["objectives"] = ca.Function("objectives", [dec, start, target], [F, g], ["dec", "start", "target"], ["F", "g"])
+    # One reverse sweep with N_SEEDS seed rows shares the forward pass: rows = seeds^T d(F, g)/d dec
+    seeds = ca.MX.sym("seeds", 3 + N_CONSTRAINTS, N_SEEDS)
+    rev = fns["objectives"].reverse(N_SEEDS)
+    adj = rev(dec, start, target, F, g, seeds[0:3, :], seeds[3:, :])[0]
+    fns["vjp"] = ca.Function(
+        "vjp", [dec, start, target, seeds], [F, g, adj], ["dec", "start", "target", "seeds"], ["F", "g", "rows"]
+    )
+    fns["nominal"] = ca.Function(
+        "nominal",
+        [dec, start, target],
+        [Z_all, U_all, REF_all, pi_n, th_n, lam_windows, F, g, S_all],
+        ["dec", "start", "target"],
+        ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S"],
+    )
+
+    # Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight count
+    fold = plain_step.mapaccum("plain_fold", N)
+    Zp, Up, Ep = fold(z0, cp_steps, basis_all, ca.repmat(p_plant, 1, N), pc_rep)
+    ref_T = _final_reference(s, cp_last)
+    e_T = ca.norm_2(Zp[0:3, N - 1] - ref_T[0:3])
+    err_row = ca.horzcat(Ep, e_T)
+    mean_err = trapz(err_row) / preset.trajectory.duration_s
+    max_err = ca.mmax(err_row)
+    u_peak = ca.mmax(Up)
+    single = ca.Function("perturbed_one", [dec, start, target, p_plant], [mean_err, max_err, u_peak, Zp[:, N - 1]])
+    M = preset.evaluation.flights
+    fns["perturbed"] = single.map("perturbed", "serial", M, [0, 1, 2], [])
+    fns["flight"] = ca.Function(
+        "flight", [dec, start, target, p_plant], [ca.horzcat(z0, Zp), ca.horzcat(Up, Up[:, N - 1]), err_row]
+    )
+    return SymbolicFlight(functions=fns)
+
+
+# ----------------------------------------------------------------------------- compilation
+@dataclass
+class BuildInfo:
+    """How the functions of a structure were obtained."""
+
+    key: str
+    mode: str  # "compiled-cached", "compiled-built", "virtual-machine"
+    seconds: float
+    library: Path | None
+
+
+def _compile(sym: SymbolicFlight, key: str, directory: Path) -> Path:
+    """Generate C for all functions, compile with the system C compiler, return the library path."""
+    directory.mkdir(parents=True, exist_ok=True)
+    lib = directory / f"cop_{key}.so"
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        name = f"cop_{key}.c"
+        cg = ca.CodeGenerator(name, {"with_header": False})
+        for f in sym.functions.values():
+            cg.add(f)
+        cg.generate(tmp + os.sep)
+        cc = os.environ.get("CC", "cc")
+        out = Path(tmp) / lib.name
+        cmd = [
+            cc,
+            *os.environ.get("COP_STUDIO_CFLAGS", "-O2 -march=native").split(),
+            "-fPIC",
+            "-shared",
+            "-o",
+            str(out),
+            str(Path(tmp) / name),
+            "-lm",
+        ]
+        subprocess.run(cmd, check=True, capture_output=True, timeout=1800)
+        os.replace(out, lib)  # atomic: concurrent builders never see a half-written library
+    return lib
+
+
+def _have_compiler() -> bool:
+    return shutil.which(os.environ.get("CC", "cc")) is not None
+
+
+class CompiledFlight:
+    """Numerical access to the flight functions of one preset structure.
+
+    Functions (all numpy in, numpy out):
+      * ``objectives(z, start, target) -> (F (3,), g (5,))``
+      * ``vjp(z, start, target, seeds (7, 3)) -> (F, g, rows (n_dec, 3))``: seeds^T d(F, g)/dz
+      * ``nominal(z, start, target) -> dict`` of the nominal flight with sensitivities
+      * ``perturbed(z, start, target, P (2, M)) -> dict`` Monte-Carlo flights (M = evaluation.flights)
+      * ``flight(z, start, target, p) -> dict`` one flight at parameters p, full states
+    """
+
+    def __init__(self, preset: Preset, *, use_cache: bool = True, compile: bool = True):
+        self.structure = FlightStructure(preset)
+        self.preset = preset
+        key = self.structure.structure_key()
+        t0 = time.perf_counter()
+        lib = cache_dir() / f"cop_{key}.so"
+        fns: dict[str, ca.Function] | None = None
+        mode = "virtual-machine"
+        if compile and use_cache and lib.is_file():
+            try:
+                fns = {name: ca.external(name, str(lib)) for name in self._names}
+                mode = "compiled-cached"
+            except RuntimeError as exc:  # a truncated or foreign library: rebuild it
+                log.warning("cached library %s unusable (%s); rebuilding", lib, exc)
+                fns = None
+        if fns is None:
+            sym = build_symbolic(self.structure)
+            if compile and _have_compiler():
+                try:
+                    lib = _compile(sym, key, cache_dir())
+                    fns = {name: ca.external(name, str(lib)) for name in self._names}
+                    mode = "compiled-built"
+                except (subprocess.SubprocessError, OSError, RuntimeError) as exc:
+                    warnings.warn(f"C compilation failed ({exc}); using CasADi's virtual machine", stacklevel=2)
+            elif compile:
+                warnings.warn("no C compiler found; using CasADi's virtual machine (slower)", stacklevel=2)
+            if fns is None:
+                fns = sym.functions
+                lib = None
+        self._fns = fns
+        self.build = BuildInfo(key=key, mode=mode, seconds=time.perf_counter() - t0, library=lib)
+
+    _names = ("objectives", "vjp", "nominal", "perturbed", "flight")
+
+    @property
+    def n_dec(self) -> int:
+        return self.structure.n_dec
+
+    def objectives(self, z, start, target) -> tuple[np.ndarray, np.ndarray]:
+        F, g = self._fns["objectives"](z, start, target)
+        return np.asarray(F).ravel(), np.asarray(g).ravel()
+
+    def vjp(self, z, start, target, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F (3,), g (4,) and seeds^T d(F, g)/dz for up to N_SEEDS seed columns (7, k): (k, n_dec)."""
+        seeds = np.asarray(seeds, float).reshape(3 + N_CONSTRAINTS, -1)
+        k = seeds.shape[1]
+        full = np.zeros((3 + N_CONSTRAINTS, N_SEEDS))
+        full[:, :k] = seeds
+        F, g, rows = self._fns["vjp"](z, start, target, full)
+        return np.asarray(F).ravel(), np.asarray(g).ravel(), np.asarray(rows).T[:k]
+
+    def nominal(self, z, start, target) -> dict[str, np.ndarray]:
+        out = self._fns["nominal"](z, start, target)
+        names = ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S"]
+        res = {k: np.asarray(v) for k, v in zip(names, out, strict=True)}
+        for k in ("pi_norm", "theta_norm", "lambda_min", "F", "g"):
+            res[k] = res[k].ravel()
+        res["t"] = self.structure.times
+        res["t_windows"] = np.arange(self.structure.n_windows) * self.preset.metrics.e2log_window_s
+        return res
+
+    def perturbed(self, z, start, target, P: np.ndarray) -> dict[str, np.ndarray]:
+        mean_err, max_err, u_peak, z_end = self._fns["perturbed"](z, start, target, P)
+        return {
+            "mean_error": np.asarray(mean_err).ravel(),
+            "max_error": np.asarray(max_err).ravel(),
+            "u_peak": np.asarray(u_peak).ravel(),
+            "z_end": np.asarray(z_end),
+        }
+
+    def flight(self, z, start, target, p) -> dict[str, np.ndarray]:
+        Z, U, E = self._fns["flight"](z, start, target, p)
+        return {"t": self.structure.times, "Z": np.asarray(Z), "U": np.asarray(U), "error": np.asarray(E).ravel()}
+
+
+_CACHE: dict[str, CompiledFlight] = {}
+
+
+def get_flight(preset: Preset) -> CompiledFlight:
+    """The (process-wide memoised) compiled functions of a preset's structure."""
+    key = FlightStructure(preset).structure_key()
+    if key not in _CACHE:
+        _CACHE[key] = CompiledFlight(preset)
+    return _CACHE[key]

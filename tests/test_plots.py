@@ -1,0 +1,229 @@
+"""Tests of the pure plot builders in ``cop_app.plots`` and of the generated quadrotor mesh."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import plotly.graph_objects as go
+import plotly.io as pio
+import pytest
+
+from cop_app import plots
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+GLB_PATH = REPO_ROOT / "static" / "quadrotor.glb"
+
+
+def _mean_and_band(fig: go.Figure, cost_label: str, xaxis: str = "x") -> tuple[np.ndarray, np.ndarray]:
+    """The mean line of a cost in a subplot, and its band trace's y (upper half then lower reversed)."""
+    traces = [t for t in fig.data if t.xaxis == xaxis]
+    for i, tr in enumerate(traces):
+        if tr.name == cost_label and tr.fill is None:
+            return np.asarray(tr.y, dtype=float), np.asarray(traces[i - 1].y, dtype=float)
+    raise AssertionError(f"no mean trace {cost_label!r} in {xaxis}")
+
+
+def _assert_compact_white(fig: go.Figure) -> None:
+    assert fig.layout.template == pio.templates["plotly_white"]
+    assert 340 <= fig.layout.height <= 460
+
+
+# ----------------------------------------------------------------------------------------------- kinds
+def test_kind_constants_are_consistent() -> None:
+    assert plots.KIND_ORDER == ["init", "pi", "theta", "e2log", "sis", "cop"]
+    assert set(plots.KIND_COLORS) == set(plots.KIND_ORDER) == set(plots.KIND_LABELS)
+    assert plots.KIND_LABELS["pi"] == "Π-optimal"
+    assert plots.sort_kinds(["point-10", "cop", "point-2", "init", "sis"]) == [
+        "init",
+        "sis",
+        "cop",
+        "point-2",
+        "point-10",
+    ]
+    assert plots.kind_color("point-3") in plots.POINT_PALETTE
+    assert plots.kind_color("point-3") == plots.kind_color("point-3")
+
+
+# ---------------------------------------------------------------------------------------- convergence
+def test_normalise_history_ratio_and_e2log_inverse() -> None:
+    np.testing.assert_allclose(plots.normalise_history(np.array([4.0, 2.0, 1.0]), "sis"), [1.0, 0.5, 0.25])
+    # F_E2LOG = -lambda_min: lambda 1 -> 2 -> 4 is an improvement, the normalised 1/lambda goes 1 -> 0.5 -> 0.25.
+    np.testing.assert_allclose(plots.normalise_history(np.array([-1.0, -2.0, -4.0]), "e2log"), [1.0, 0.5, 0.25])
+    # Losing observability (lambda shrinks) is > 1, i.e. worse, like the other costs.
+    assert plots.normalise_history(np.array([-2.0, -1.0]), "e2log")[1] == pytest.approx(2.0)
+    # lambda_min <= 0 has no inverse: NaN, not inf.
+    out = plots.normalise_history(np.array([-1.0, 0.0, 0.5]), "e2log")
+    assert out[0] == 1.0 and np.isnan(out[1:]).all()
+
+
+def test_pad_histories_with_last_value() -> None:
+    stack = plots.pad_histories([np.array([1.0, 2.0]), np.array([3.0, 4.0, 5.0, 6.0]), np.array([])])
+    np.testing.assert_array_equal(stack, [[1, 2, 2, 2], [3, 4, 5, 6]])
+
+
+def test_convergence_figure_known_statistics() -> None:
+    # sis runs normalise to [1, .5, .5(pad)] and [1, 1, .5]; e2log runs to [1, .5] -> [1, .5, .5] and [1, 1, .25].
+    histories = {
+        "sis": [
+            {"sis": np.array([2.0, 1.0]), "e2log": np.array([-1.0, -2.0])},
+            {"sis": np.array([4.0, 4.0, 2.0]), "e2log": np.array([-2.0, -2.0, -8.0])},
+        ],
+        "e2log": [{"sis": np.array([1.0, 3.0]), "e2log": np.array([-1.0, -4.0])}],
+        "cop": [{"sis": np.array([1.0, 0.5]), "e2log": np.array([-1.0, -2.0]), "cop": np.array([10.0, 5.0, 2.0])}],
+    }
+    fig = plots.convergence_figure(histories)
+    # 3 subplots; sis: 2 costs, e2log: 2 costs, cop: 3 costs; each cost = band + mean.
+    assert len(fig.layout.annotations) == 3
+    assert [a.text for a in fig.layout.annotations] == ["E2LOG optimisation", "SIS optimisation", "COP optimisation"]
+    assert len(fig.data) == 2 * (2 + 2 + 3)
+    # Kinds in display order: e2log (x), sis (x2), cop (x3).
+    mean, band = _mean_and_band(fig, plots.COST_LABELS["sis"], xaxis="x2")
+    np.testing.assert_allclose(mean, [1.0, 0.75, 0.5])
+    upper = band[: mean.size]
+    lower = band[mean.size :][::-1]
+    np.testing.assert_allclose(upper - mean, [0.0, 0.25, 0.0])
+    np.testing.assert_allclose(mean - lower, [0.0, 0.25, 0.0])
+    mean_e, _ = _mean_and_band(fig, plots.COST_LABELS["e2log"], xaxis="x2")
+    np.testing.assert_allclose(mean_e, [1.0, 0.75, 0.375])
+    mean_c, _ = _mean_and_band(fig, plots.COST_LABELS["cop"], xaxis="x3")
+    np.testing.assert_allclose(mean_c, [1.0, 0.5, 0.2])
+    # One legend entry per cost; the dotted reference line at 1 in every subplot.
+    assert sorted(t.name for t in fig.data if t.showlegend is not False) == sorted(plots.COST_LABELS.values())
+    assert [s.y0 for s in fig.layout.shapes] == [1.0, 1.0, 1.0]
+    assert all(s.line.dash == "dot" for s in fig.layout.shapes)
+    _assert_compact_white(fig)
+
+
+def test_convergence_mean_starts_at_one_on_random_runs() -> None:
+    rng = np.random.default_rng(0)
+    runs = [
+        {"sis": rng.uniform(1, 100) * rng.uniform(0.5, 1.5, n), "e2log": -rng.uniform(1e-3, 1.0, n)}
+        for n in rng.integers(3, 30, size=8)
+    ]
+    mean, std = plots.convergence_statistics(runs, "sis")
+    assert mean[0] == pytest.approx(1.0) and std[0] == pytest.approx(0.0)
+    mean_e, _ = plots.convergence_statistics(runs, "e2log")
+    assert mean_e[0] == pytest.approx(1.0)
+    assert mean.size == max(len(r["sis"]) for r in runs)
+    empty_mean, empty_std = plots.convergence_statistics(runs, "cop")
+    assert empty_mean.size == 0 and empty_std.size == 0
+
+
+# ------------------------------------------------------------------------------------------ box plots
+def test_tracking_box_figure_layout_and_float32() -> None:
+    rng = np.random.default_rng(1)
+    errors = {
+        kind: {0.01: rng.uniform(0, 0.1, 30), 0.05: rng.uniform(0, 0.3, 30)} for kind in ("cop", "init", "sis", "e2log")
+    }
+    fig = plots.tracking_box_figure(errors)
+    assert [a.text for a in fig.layout.annotations] == ["±1 %", "±5 %"]
+    assert len(fig.data) == 8
+    assert all(isinstance(t, go.Box) for t in fig.data)
+    first = [t for t in fig.data if t.xaxis == "x"]
+    assert [t.name for t in first] == ["INIT", "E2LOG", "SIS", "COP"]
+    assert all(np.asarray(t.y).dtype == np.float32 for t in fig.data)
+    assert first[0].marker.color == plots.KIND_COLORS["init"]
+    assert '"dtype":"f4"' in fig.to_json()
+    np.testing.assert_allclose(first[3].y, errors["cop"][0.01].astype(np.float32))
+    assert sum(t.showlegend is not False for t in fig.data) == 4
+    _assert_compact_white(fig)
+
+
+def test_estimation_box_figure_two_log_subplots() -> None:
+    rng = np.random.default_rng(2)
+    stds = {k: rng.uniform(1e-3, 1e-1, (10, 2)) for k in ("init", "sis", "e2log", "cop")}
+    fig = plots.estimation_box_figure(stds)
+    assert len(fig.layout.annotations) == 2
+    assert len(fig.data) == 8
+    assert fig.layout.yaxis.type == "log" and fig.layout.yaxis2.type == "log"
+    km = [t for t in fig.data if t.xaxis == "x2"]
+    np.testing.assert_allclose(km[-1].y, stds["cop"][:, 1].astype(np.float32))
+    assert np.asarray(km[-1].y).dtype == np.float32
+    _assert_compact_white(fig)
+
+
+# --------------------------------------------------------------------------------------------- pareto
+def test_pareto_figure_customdata_axes_and_references() -> None:
+    points = [
+        {"label": "COP", "kind": "cop", "F": np.array([1.0, 2.0, -3.0]), "id": 7},
+        {"label": "INIT", "kind": "init", "F": np.array([4.0, 5.0, -1.0]), "id": 1},
+        {"label": "w=(.2,.3,.5)", "kind": "point-12", "F": np.array([2.0, 2.5, -2.0]), "id": 12},
+        {"label": "no id", "kind": "cop", "F": np.array([1.5, 2.5, -2.5])},
+    ]
+    utopia, nadir = np.array([0.5, 1.0, -4.0]), np.array([5.0, 6.0, -0.5])
+    fig = plots.pareto_figure(points, utopia, nadir, axes=("F_Theta", "F_E2LOG"))
+    assert [t.name for t in fig.data] == ["INIT", "COP", "w=(.2,.3,.5)", "utopia F^O", "nadir F^N"]
+    cop = fig.data[1]
+    assert list(cop.customdata) == [7, None]
+    np.testing.assert_allclose(cop.x, [2.0, 2.5])
+    np.testing.assert_allclose(cop.y, [-3.0, -2.5])
+    assert list(fig.data[2].customdata) == [12]
+    assert fig.data[2].marker.color in plots.POINT_PALETTE
+    assert all(s in cop.hovertext[0] for s in ("F_Π = 1", "F_Θ = 2", "F_E2LOG = -3"))
+    assert fig.data[3].marker.symbol == "star" and fig.data[4].marker.symbol == "x"
+    assert (fig.data[3].x[0], fig.data[3].y[0]) == (1.0, -4.0)
+    assert fig.layout.xaxis.title.text.startswith("F_Θ")
+    _assert_compact_white(fig)
+    assert len(plots.pareto_figure(points, None, None).data) == 3
+    with pytest.raises(ValueError, match="F_Lambda"):
+        plots.pareto_figure(points, None, None, axes=("F_Pi", "F_Lambda"))
+
+
+# ----------------------------------------------------------------------------------------- timeseries
+def test_timeseries_figure() -> None:
+    t = np.linspace(0.0, 20.0, 11)
+    fig = plots.timeseries_figure(t, {"rotor 1": t * 2, "cop": t, "sis": -t}, "rotor speeds", "rotor speed [rev/s]")
+    assert len(fig.data) == 3
+    assert [tr.name for tr in fig.data] == ["rotor 1", "COP", "SIS"]
+    assert fig.data[1].line.color == plots.KIND_COLORS["cop"]
+    assert fig.layout.yaxis.title.text == "rotor speed [rev/s]"
+    assert fig.layout.title.text == "rotor speeds"
+    _assert_compact_white(fig)
+    with pytest.raises(ValueError, match="bad"):
+        plots.timeseries_figure(t, {"bad": t[:-1]}, "x", "y")
+
+
+# --------------------------------------------------------------------------------------------- report
+def test_figure_to_html_includes_plotlyjs_once_and_every_div() -> None:
+    t = np.arange(5.0)
+    figs = [(f"Figure {i} <x>", plots.timeseries_figure(t, {"a": t * i}, f"f{i}", "y [-]")) for i in range(3)]
+    page = plots.figure_to_html(figs, "COP report", tables_html="<table id='summary'><tr><td>1</td></tr></table>")
+    assert page.startswith("<!DOCTYPE html>")
+    assert page.count("plotly.js v") == 1
+    for i in range(3):
+        assert f'id="cop-fig-{i}"' in page
+        assert f"<h2>Figure {i} &lt;x&gt;</h2>" in page
+    assert page.count('class="plotly-graph-div"') == 3
+    assert "<table id='summary'>" in page
+    assert "<script src=" not in page  # self-contained: no CDN
+
+
+# ----------------------------------------------------------------------------------------------- mesh
+def test_quadrotor_glb_exists_loads_and_has_the_right_size() -> None:
+    trimesh = pytest.importorskip("trimesh")
+    assert GLB_PATH.is_file()
+    assert GLB_PATH.stat().st_size < 100_000
+    scene = trimesh.load(GLB_PATH, force="scene")
+    lo, hi = scene.bounds
+    np.testing.assert_allclose(lo[:2], [-0.23, -0.23], atol=0.01)
+    np.testing.assert_allclose(hi[:2], [0.23, 0.23], atol=0.01)
+    assert -0.03 < lo[2] < 0.0 < hi[2] < 0.04
+    colors = {name: tuple(g.visual.material.baseColorFactor[:3]) for name, g in scene.geometry.items()}
+    front = [n for n in colors if n.startswith("rotor_") and "front" in n]
+    assert len(front) == 1 and colors[front[0]][0] > 150 and colors[front[0]][1] < 80
+    # The front (red) rotor is the one at +x.
+    front_centre = scene.geometry[front[0]].bounds.mean(axis=0)
+    np.testing.assert_allclose(front_centre, [0.17, 0.0, 0.02], atol=1e-6)
+
+
+def test_quadrotor_glb_is_up_to_date_with_its_script() -> None:
+    pytest.importorskip("trimesh")
+    spec = importlib.util.spec_from_file_location(
+        "make_quadrotor_mesh", REPO_ROOT / "scripts" / "make_quadrotor_mesh.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.export_glb(module.build_quadrotor_scene()) == GLB_PATH.read_bytes()
