@@ -190,7 +190,9 @@ class PlanningOptions:
         choices=("gradient", "cobyla"),
     )
     rho: float = _f(1e-4, 1e-4, 1e-2, "", "augmentation rho of the Tchebycheff utility")
-    rho_normalised: bool = _f(False, doc="scale the rho-sum by lambda_j (the paper does not)")
+    rho_normalised: bool = _f(
+        True, doc="divide each rho-sum term by |F^N - F^O| (default, a deviation; false: the paper's literal sum)"
+    )
     max_evals: int = _f(200, 1, 100000, "", "objective evaluations per optimisation")
     max_time_s: float = _f(60.0, 0.1, 86400.0, "s", "wall-time limit per optimisation")
     precondition_max_evals: int = _f(60, 1, 100000, "", "evaluations of the rotor-limit preconditioning")
@@ -199,6 +201,9 @@ class PlanningOptions:
     rotor_margin: float = _f(0.02, 0.0, 0.5, "", "rotor-limit constraint margin (fraction of the range)")
     constraint_sharpness: float = _f(200.0, 1.0, 1e4, "", "Kreisselmeier-Steinhauser aggregation sharpness")
     seed: int = _f(0, 0, 2**31 - 1, "", "seed of the random initial way-points")
+    init_spread: float = _f(
+        0.3, 0.0, 1.0, "", "random initial way-points: fraction of the box around the straight line (1: whole box)"
+    )
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,28 @@ update to round-off; the relinearisation is kept for other sensor sets and for t
 **Consistency.** With :math:`e = x_a \boxminus \hat x_a`, the normalised estimation error squared
 :math:`\epsilon = e^\top P^{-1} e` follows :math:`\chi^2_{14}` for a consistent filter.
 
+**Sample timing.** The accelerometer sample at :math:`t_k` uses the input applied from :math:`t_k`
+on (:math:`u_k`; at the final instant the last applied input, or :math:`u_N` when given) and the
+rotor-speed sample :math:`\tilde u_k` of the same instant, which is also the input of the next
+propagation step. That shared noise is the origin of :math:`M_j`.
+
+**What to expect (measured, see ``tests/test_estimator.py``).**
+
+* The accelerometer measures :math:`k_f \sum u_i / m` directly, so the final std of kf is set by
+  the sensor and rotor noise and the mean thrust, and depends little on the trajectory (the
+  exciting and the hover test flights differ by about 1 %). km is seen only through the yaw
+  dynamics and depends strongly on the yaw excitation.
+* Errors in variables: the noisy rotor speeds enter both the Jacobian :math:`F` (as regressor of km
+  in the yaw dynamics) and the process noise, a correlation the EKF does not model (it is inherent
+  to propagating with measured inputs). km is therefore biased toward zero, roughly by the factor
+  :math:`\sigma_{\Delta u}^2 / \overline{\Delta u^2}` of yaw-input noise to yaw-input excitation. On
+  the 20 s Lissajous test flight the mean final km error over 20 runs is -0.8 sigma (-0.5 %) when
+  the runs start 1 % off and -1.0 sigma (-0.8 %) when they start 30 % off. With constant hover input and a 30 % initial
+  spread km crosses zero within seconds in many runs (status ``diverged``); with a 1 % spread the
+  filter stays consistent even in hover. kf is not affected measurably.
+* A flight integrated with the controller inside the RK4 stages (not zero-order hold) is a small
+  model mismatch; on the paper preset's flight (dt = 10 ms) the NEES stays consistent.
+
 Internally the parameters are scaled by the vehicle's nominal values (so the covariance entries
 are O(1) relative quantities); every input and output is in physical units. Every sample is
 processed, including the first one (prior ``x0_guess`` at :math:`t_0`, then the update). All runs
@@ -98,6 +120,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import platformdirs
+from scipy.stats import chi2
 
 from cop_app.config import MODEL_VERSION, EstimationOptions, MetricOptions, VehicleParams
 from cop_app.model import NU, NX, dynamics, quat_multiply, specific_force_body
@@ -124,7 +147,9 @@ INITIAL_STATE_STD = (1e-3, 1e-3, 1e-3, 1e-3)
 MIN_PARAM_STD_REL = 1e-6
 """Floor of the initial relative parameter std (keeps P0 invertible when initial_spread = 0)."""
 DIVERGENCE_FACTOR = 10.0
-"""A run has diverged when kf or km leaves (p_ref / factor, p_ref * factor) or P loses positivity."""
+"""A run has diverged (status 'diverged') when kf or km leaves (0, factor * p_ref) or a diagonal entry of P
+is not positive; NaN or inf anywhere gives status 'nan'. Large but finite errors are not failures: they
+show in the estimates."""
 
 _ESTIMATOR_VERSION = "cop-ekf-1"
 """Bumped whenever the generated EKF functions change; part of the compiled-library key."""
@@ -167,6 +192,21 @@ class Measurements:
     def u_meas(self) -> np.ndarray:
         """(..., K*substeps+1, 4) (rev/s)^2 squared measured rotor speeds (biased by +sigma_s^2)."""
         return self.rotor_speed_rev_s**2
+
+    def select(self, run: int) -> Measurements:
+        """The measurements of one run of a batch, without the run axis."""
+        if self.runs is None:
+            raise ValueError("select: these measurements have no run axis")
+        return Measurements(
+            t=self.t,
+            position_m=self.position_m[run],
+            accel_body_m_s2=self.accel_body_m_s2[run],
+            gyro_rad_s=self.gyro_rad_s[run],
+            rotor_speed_rev_s=self.rotor_speed_rev_s[run],
+            flight_dt_s=self.flight_dt_s,
+            substeps=self.substeps,
+            sample_index=self.sample_index,
+        )
 
     def z(self) -> np.ndarray:
         """(..., K+1, 9) stacked measurement vectors (position, accelerometer, gyroscope)."""
@@ -360,7 +400,7 @@ def _compile(functions: tuple[ca.Function, ...], lib: Path) -> None:
 @functools.lru_cache(maxsize=16)
 def _functions(vehicle: VehicleParams, dt_s: float, substeps: int, p_ref: tuple[float, float], compiled: bool):
     """(step, meas, mode): compiled C from the on-disk cache (built once, about 1 s) when ``compiled``
-    and a C compiler exist, else CasADi's virtual machine (about 4x slower)."""
+    and a C compiler exist, else CasADi's virtual machine (the whole filter about 2x slower)."""
     if compiled:
         blob = json.dumps([MODEL_VERSION, _ESTIMATOR_VERSION, asdict(vehicle), dt_s, substeps, p_ref], default=float)
         lib = cache_dir() / f"cop_ekf_{hashlib.sha256(blob.encode()).hexdigest()[:16]}.so"
@@ -453,6 +493,7 @@ def synthesize_measurements(
         runs: draw ``runs`` independent noise realisations along a leading axis (None: one, no axis).
     Returns:
         :class:`Measurements` with K = N // M samples after the first (a tail shorter than M is dropped).
+        Negative inputs (outside any rotor's range) are clipped to 0 before the sensors see them.
     """
     t = np.asarray(t, float)
     x_true, u_true, p_true = np.asarray(x_true, float), np.asarray(u_true, float), np.asarray(p_true, float)
@@ -595,14 +636,14 @@ def run_ekf(
         P = A @ P @ A.transpose(0, 2, 1) + K @ Rbar @ K.transpose(0, 2, 1)
         P = 0.5 * (P + P.transpose(0, 2, 1))
         cross = K @ DS
-        x = _boxplus_np(x, delta)
+        x = boxplus(x, delta)
 
         # failures: the run is frozen on a safe dummy state and its history stays NaN
         diag = np.diagonal(P, axis1=1, axis2=2)
         with np.errstate(invalid="ignore"):
             finite = np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2))
             theta = x[:, 13:15]
-            sane = ((theta > 1 / DIVERGENCE_FACTOR) & (theta < DIVERGENCE_FACTOR)).all(axis=1) & (diag > 0).all(axis=1)
+            sane = ((theta > 0) & (theta < DIVERGENCE_FACTOR)).all(axis=1) & (diag > 0).all(axis=1)
         for bad, name in ((alive & ~finite, "nan"), (alive & finite & ~sane, "diverged")):
             status[bad], failed_at[bad] = name, j
         alive &= finite & sane
@@ -635,8 +676,15 @@ def run_ekf(
     )
 
 
-def _boxplus_np(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
-    """(B, 15) ⊞ (B, 14) -> (B, 15) with a unit quaternion (NumPy twin of :func:`_boxplus`)."""
+def boxplus(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """x ⊞ dx of the module docs (NumPy twin of the symbolic ``_boxplus``).
+
+    Args:
+        x: (B, 15) augmented states (r, v, q wxyz, omega, kf, km).
+        dx: (B, 14) error states (dr m, dv m/s, dtheta rad body frame, domega rad/s, dkf, dkm).
+    Returns:
+        (B, 15) with a unit quaternion.
+    """
     out = x.copy()
     out[:, 0:6] += dx[:, 0:6]
     out[:, 10:15] += dx[:, 9:14]
@@ -657,8 +705,6 @@ def augmented_truth(meas: Measurements, x_true: np.ndarray, p_true: np.ndarray) 
 
 def nees_bounds(dof: int = NE, confidence: float = 0.95, runs: int = 1) -> tuple[float, float]:
     """Two-sided chi-square bounds of the (run-averaged) NEES: chi2.ppf((1 -+ c)/2, runs dof) / runs."""
-    from scipy.stats import chi2
-
     a = (1 - confidence) / 2
     return float(chi2.ppf(a, runs * dof) / runs), float(chi2.ppf(1 - a, runs * dof) / runs)
 

@@ -60,8 +60,8 @@ NZ = NX + 3
 """Closed-loop state: plant (13) + position integrator (3)."""
 N_CONSTRAINTS = 4
 """Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m)."""
-N_SEEDS = 3
-"""Seed rows of the compiled vector-Jacobian product (objective, rotor limit, end condition)."""
+N_SEEDS = 5
+"""Seed rows of the compiled vector-Jacobian product (three objectives, rotor limit, end condition)."""
 
 
 def cache_dir() -> Path:
@@ -276,7 +276,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     pc_rep = ca.repmat(ca.DM(p_nom), 1, N)
 
     def nominal_flight(p_vec):
-        fold = sens_step.mapaccum("sens_fold", N)
+        fold = sens_step.mapaccum("sens_fold", N, 2)  # both z and S are accumulators
         Z, Sa, U, TH, REF = fold(z0, ca.DM.zeros(NZ * NP, 1), cp_steps, basis_all, ca.repmat(p_vec, 1, N), pc_rep)
         zN, SN = Z[:, N - 1], Sa[:, N - 1]
         ref_T = _final_reference(s, cp_last)
@@ -379,34 +379,41 @@ class BuildInfo:
     key: str
     mode: str  # "compiled-cached", "compiled-built", "virtual-machine"
     seconds: float
-    library: Path | None
+    libraries: dict[str, Path]
 
 
-def _compile(sym: SymbolicFlight, key: str, directory: Path) -> Path:
-    """Generate C for all functions, compile with the system C compiler, return the library path."""
-    directory.mkdir(parents=True, exist_ok=True)
-    lib = directory / f"cop_{key}.so"
+def _compile_one(fn: ca.Function, key: str, directory: Path) -> Path:
+    """Generate C for one function, compile it with the system C compiler, return the library."""
+    lib = directory / f"cop_{key}_{fn.name()}.so"
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        name = f"cop_{key}.c"
+        name = f"cop_{key}_{fn.name()}.c"
         cg = ca.CodeGenerator(name, {"with_header": False})
-        for f in sym.functions.values():
-            cg.add(f)
+        cg.add(fn)
         cg.generate(tmp + os.sep)
         cc = os.environ.get("CC", "cc")
+        flags = os.environ.get("COP_STUDIO_CFLAGS", "-O2 -march=native").split()
         out = Path(tmp) / lib.name
-        cmd = [
-            cc,
-            *os.environ.get("COP_STUDIO_CFLAGS", "-O2 -march=native").split(),
-            "-fPIC",
-            "-shared",
-            "-o",
-            str(out),
-            str(Path(tmp) / name),
-            "-lm",
-        ]
+        cmd = [cc, *flags, "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / name), "-lm"]
         subprocess.run(cmd, check=True, capture_output=True, timeout=1800)
         os.replace(out, lib)  # atomic: concurrent builders never see a half-written library
     return lib
+
+
+def _compile(sym: SymbolicFlight, key: str, directory: Path) -> dict[str, Path]:
+    """Compile every function into its own library, two compiler processes at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    directory.mkdir(parents=True, exist_ok=True)
+    # the reverse-mode library is by far the largest: start it first
+    order = sorted(sym.functions, key=lambda n: n != "vjp")
+    with ThreadPoolExecutor(max_workers=max(1, min(2, os.cpu_count() or 1))) as pool:
+        futures = {n: pool.submit(_compile_one, sym.functions[n], key, directory) for n in order}
+        return {n: f.result() for n, f in futures.items()}
+
+
+def library_paths(key: str) -> dict[str, Path]:
+    """Cached library of each compiled function of a structure key."""
+    return {n: cache_dir() / f"cop_{key}_{n}.so" for n in CompiledFlight._names}
 
 
 def _have_compiler() -> bool:
@@ -418,7 +425,7 @@ class CompiledFlight:
 
     Functions (all numpy in, numpy out):
       * ``objectives(z, start, target) -> (F (3,), g (5,))``
-      * ``vjp(z, start, target, seeds (7, 3)) -> (F, g, rows (n_dec, 3))``: seeds^T d(F, g)/dz
+      * ``vjp(z, start, target, seeds (7, 5)) -> (F, g, rows (n_dec, 3))``: seeds^T d(F, g)/dz
       * ``nominal(z, start, target) -> dict`` of the nominal flight with sensitivities
       * ``perturbed(z, start, target, P (2, M)) -> dict`` Monte-Carlo flights (M = evaluation.flights)
       * ``flight(z, start, target, p) -> dict`` one flight at parameters p, full states
@@ -429,22 +436,22 @@ class CompiledFlight:
         self.preset = preset
         key = self.structure.structure_key()
         t0 = time.perf_counter()
-        lib = cache_dir() / f"cop_{key}.so"
+        libs = library_paths(key)
         fns: dict[str, ca.Function] | None = None
         mode = "virtual-machine"
-        if compile and use_cache and lib.is_file():
+        if compile and use_cache and all(p.is_file() for p in libs.values()):
             try:
-                fns = {name: ca.external(name, str(lib)) for name in self._names}
+                fns = {name: ca.external(name, str(path)) for name, path in libs.items()}
                 mode = "compiled-cached"
             except RuntimeError as exc:  # a truncated or foreign library: rebuild it
-                log.warning("cached library %s unusable (%s); rebuilding", lib, exc)
+                log.warning("cached library in %s unusable (%s); rebuilding", cache_dir(), exc)
                 fns = None
         if fns is None:
             sym = build_symbolic(self.structure)
             if compile and _have_compiler():
                 try:
-                    lib = _compile(sym, key, cache_dir())
-                    fns = {name: ca.external(name, str(lib)) for name in self._names}
+                    libs = _compile(sym, key, cache_dir())
+                    fns = {name: ca.external(name, str(path)) for name, path in libs.items()}
                     mode = "compiled-built"
                 except (subprocess.SubprocessError, OSError, RuntimeError) as exc:
                     warnings.warn(f"C compilation failed ({exc}); using CasADi's virtual machine", stacklevel=2)
@@ -452,9 +459,9 @@ class CompiledFlight:
                 warnings.warn("no C compiler found; using CasADi's virtual machine (slower)", stacklevel=2)
             if fns is None:
                 fns = sym.functions
-                lib = None
+                libs = {}
         self._fns = fns
-        self.build = BuildInfo(key=key, mode=mode, seconds=time.perf_counter() - t0, library=lib)
+        self.build = BuildInfo(key=key, mode=mode, seconds=time.perf_counter() - t0, libraries=libs)
 
     _names = ("objectives", "vjp", "nominal", "perturbed", "flight")
 

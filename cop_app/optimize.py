@@ -1,0 +1,347 @@
+r"""Constrained trajectory optimisation over NLopt (paper Eq. ``fmincon``; brief Sec. 6-7).
+
+Problem, in the optimiser vector :math:`z = (a, \delta)` (interior way-points, end offset):
+
+.. math::
+    \min_z U(z) \quad \text{s.t.} \quad z \in \mathcal{A}, \quad
+    g_\text{rotor}(z) \le 0, \quad \|r(T) - P_T\|^2 \le \epsilon^2
+
+``g_rotor`` is the Kreisselmeier-Steinhauser aggregate of the squared-rotor-speed limits along the
+nominal closed loop (:mod:`cop_app.flight`); ε is ``trajectory.end_tolerance_m``.
+
+Two methods:
+
+* ``gradient``: NLopt ``LD_SLSQP`` on the exact gradients of the compiled graph (one reverse
+  sweep with several seed rows per iterate). Tchebycheff utilities use the smooth epigraph form
+  with an extra variable α.
+* ``cobyla``: NLopt ``LN_COBYLA`` on values only, the paper's method.
+
+Variables are scaled to [0, 1] over the admissible box so the solvers see unit-free steps.
+Every call returns an :class:`OptimizationResult` (status, best point, objective values, worst
+constraint violation, evaluations, wall time, the full cost history); expected failures
+(infeasible, diverged, limits reached) are statuses, never exceptions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import nlopt
+import numpy as np
+
+from cop_app import tchebycheff as tch
+from cop_app.flight import CompiledFlight
+
+OBJECTIVE_NAMES = ("F_Pi", "F_Theta", "F_E2LOG")
+FIRST_STEP = 0.05
+"""Length of SLSQP's first step in scaled [0, 1] variables (sets the objective scale)."""
+STATUS_OK = ("converged", "max_evals", "max_time")
+"""Statuses of a usable (feasible) result; others: infeasible, diverged, failed, cancelled."""
+
+
+@dataclass(frozen=True)
+class Goal:
+    """What to minimise: one objective, a Tchebycheff utility, or the distance to an anchor point.
+
+    ``kind``: ``"single"`` (``index`` of F), ``"tchebycheff"`` (``weights``, ``utopia``, ``nadir``,
+    ``rho``, ``normalised``), ``"feasibility"`` (squared scaled distance to ``anchor``: used by
+    preconditioning to project a random trajectory onto the constraints).
+    """
+
+    kind: str
+    index: int = 0
+    weights: tuple[float, ...] = (1 / 3, 1 / 3, 1 / 3)
+    utopia: tuple[float, ...] = (0.0, 0.0, 0.0)
+    nadir: tuple[float, ...] = (1.0, 1.0, 1.0)
+    rho: float = 1e-4
+    normalised: bool = False
+    anchor: tuple[float, ...] | None = None
+
+    def value(self, F: np.ndarray, x: np.ndarray | None = None) -> float:
+        """U at objective values F (and scaled variables x for the feasibility goal)."""
+        if self.kind == "single":
+            return float(F[self.index])
+        if self.kind == "tchebycheff":
+            return tch.tchebycheff(F, self.utopia, self.nadir, self.weights, self.rho, self.normalised)
+        return float(np.sum((x[: len(self.anchor)] - np.asarray(self.anchor)) ** 2))
+
+
+@dataclass
+class OptimizationResult:
+    """Outcome of one optimisation (mav_trajectory_generation's OptimizationInfo, in spirit)."""
+
+    status: str
+    z: np.ndarray
+    F: np.ndarray
+    g: np.ndarray
+    U: float
+    max_violation: float
+    evaluations: int
+    gradient_evaluations: int
+    wall_time_s: float
+    optimizer: str
+    message: str = ""
+    history: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status in STATUS_OK
+
+    def to_payload(self) -> dict:
+        return {
+            "status": self.status,
+            "z": self.z,
+            "F": self.F,
+            "g": self.g,
+            "U": self.U,
+            "max_violation": self.max_violation,
+            "evaluations": self.evaluations,
+            "gradient_evaluations": self.gradient_evaluations,
+            "wall_time_s": self.wall_time_s,
+            "optimizer": self.optimizer,
+            "message": self.message,
+            "history": dict(self.history),
+        }
+
+    @classmethod
+    def from_payload(cls, d: dict) -> OptimizationResult:
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+
+
+class Cancelled(Exception):
+    """Raised inside callbacks to stop NLopt when the caller cancels."""
+
+
+def decision_bounds(flight: CompiledFlight) -> tuple[np.ndarray, np.ndarray]:
+    """Box of the optimiser vector z: admissible way-point box A, then ±end_offset_bound (m)."""
+    s, t = flight.structure, flight.preset.trajectory
+    lo_a, hi_a = s.layout.box(*t.box())
+    b = t.end_offset_bound_m
+    return np.concatenate([lo_a, [-b] * 3]), np.concatenate([hi_a, [b] * 3])
+
+
+class _Evaluator:
+    """Memoised values and seed-row gradients of one iterate, with the evaluation history."""
+
+    def __init__(self, flight, start, target, goal, lo, hi, cancel, progress, label):
+        self.flight, self.start, self.target, self.goal = flight, start, target, goal
+        self.lo, self.hi, self.span = lo, hi, hi - lo
+        self.tol2 = flight.preset.trajectory.end_tolerance_m**2
+        self.cancel, self.progress, self.label = cancel, progress, label
+        self.rows: dict[str, list] = {
+            k: [] for k in ("U", "F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "end_error_m", "feasible", "z")
+        }
+        self.evaluations = self.gradient_evaluations = 0
+        self.best: tuple | None = None  # (feasible, -violation, -U) ordering via key
+        self._key_vals = self._key_grad = None
+
+    def z_of(self, x):
+        return self.lo + self.span * x
+
+    def values(self, x):
+        key = x.tobytes()
+        if self._key_vals != key:
+            if self.cancel is not None and self.cancel():
+                raise Cancelled()
+            F, g = self.flight.objectives(self.z_of(x), self.start, self.target)
+            self._vals = (F, g)
+            self._key_vals = key
+            self._record(x, F, g)
+        return self._vals
+
+    def gradients(self, x):
+        """(F, g, dF/dx (3, n), d g_rotor/dx (n,), d ||e||^2/dx (n,)) in scaled variables."""
+        key = x.tobytes()
+        if self._key_grad != key:
+            F, g = self.values(x)
+            seeds = np.zeros((7, 5))
+            seeds[0, 0] = seeds[1, 1] = seeds[2, 2] = seeds[3, 3] = 1.0
+            seeds[4:7, 4] = 2.0 * g[1:4]
+            _, _, rows = self.flight.vjp(self.z_of(x), self.start, self.target, seeds)
+            rows = rows * self.span  # chain rule to the scaled variables
+            self._grads = (F, g, rows[0:3], rows[3], rows[4])
+            self._key_grad = key
+            self.gradient_evaluations += 1
+        return self._grads
+
+    def constraint_values(self, g):
+        """Scaled constraints (rotor KS, end) <= 0."""
+        return np.array([g[0], float(np.dot(g[1:4], g[1:4])) / self.tol2 - 1.0])
+
+    def _record(self, x, F, g):
+        self.evaluations += 1
+        finite = bool(np.all(np.isfinite(F)) and np.all(np.isfinite(g)))
+        U = self.goal.value(F, x) if finite else math.inf
+        end = float(np.linalg.norm(g[1:4])) if finite else math.inf
+        tol = math.sqrt(self.tol2)
+        violation = max(0.0, float(g[0]), end - tol) if finite else math.inf
+        feasible = bool(finite and g[0] <= 1e-6 and end <= tol * (1 + 1e-3))
+        for k, v in zip(self.rows, (U, *F, g[0], end), strict=False):
+            self.rows[k].append(float(v))
+        self.rows["feasible"].append(feasible)
+        self.rows["z"].append(self.z_of(x))
+        rank = (feasible, -violation if not feasible else 0.0, -U)
+        if self.best is None or rank > self.best[0]:
+            self.best = (rank, x.copy(), F.copy(), g.copy(), U, violation)
+        if self.progress is not None:
+            self.progress(self.label, self.evaluations, U)
+
+
+def optimize(
+    flight: CompiledFlight,
+    goal: Goal,
+    z0: np.ndarray,
+    start: np.ndarray,
+    target: np.ndarray,
+    *,
+    method: str = "gradient",
+    max_evals: int = 200,
+    max_time_s: float = 60.0,
+    xtol_rel: float = 1e-6,
+    ftol_rel: float = 1e-7,
+    cancel: Callable[[], bool] | None = None,
+    progress: Callable[[str, int, float], None] | None = None,
+    label: str = "",
+) -> OptimizationResult:
+    """Minimise ``goal`` from ``z0`` under the rotor-limit and end-on-target constraints."""
+    t0 = time.perf_counter()
+    lo, hi = decision_bounds(flight)
+    start, target = np.asarray(start, float), np.asarray(target, float)
+    x0 = np.clip((np.asarray(z0, float) - lo) / (hi - lo), 0.0, 1.0)
+    ev = _Evaluator(flight, start, target, goal, lo, hi, cancel, progress, label)
+    n = x0.size
+    epigraph = method == "gradient" and goal.kind == "tchebycheff"
+    if method not in ("gradient", "cobyla"):
+        raise ValueError(f"optimizer: {method!r} is not allowed; expected 'gradient' or 'cobyla'")
+
+    F0, _ = ev.values(x0)
+    if not np.all(np.isfinite(F0)):
+        return _result(ev, "diverged", "the initial trajectory's closed loop diverged", method, t0, x0)
+
+    lam = tch.scales(goal.weights, goal.utopia, goal.nadir)
+    aug = goal.rho * tch.augmentation(goal.utopia, goal.nadir, goal.normalised)
+    O = np.asarray(goal.utopia)
+    obj_scale = 1.0
+    if method == "gradient" and goal.kind != "feasibility":
+        # SLSQP's first quasi-Newton step is the scaled gradient itself (identity Hessian): scale the
+        # objective so that this step is FIRST_STEP of the box, not a leap far outside the
+        # constraints (F_E2LOG grows without bound with aggressive flight).
+        _, _, dF0, _, _ = ev.gradients(x0)
+        slope = (
+            np.linalg.norm(dF0[goal.index])
+            if goal.kind == "single"
+            else np.max(np.linalg.norm(lam[:, None] * dF0, axis=1))
+        )
+        obj_scale = FIRST_STEP / max(float(slope), 1e-12)
+        if epigraph:  # scale the utility, i.e. alpha and the epigraph constraints together
+            lam, aug = lam * obj_scale, aug * obj_scale
+
+    def objective(xe, grad):
+        x = xe[:n]
+        if epigraph:
+            alpha = xe[n]
+            if grad.size:
+                F, _, dF, _, _ = ev.gradients(x)
+                grad[:n] = aug @ dF
+                grad[n] = 1.0
+            else:
+                F, _ = ev.values(x)
+            return float(alpha + aug @ (F - O)) if np.all(np.isfinite(F)) else 1e30
+        if goal.kind == "feasibility":
+            a = np.asarray(goal.anchor)
+            if grad.size:
+                grad[:] = 0.0
+                grad[: a.size] = 2.0 * (x[: a.size] - a)
+            ev.values(x)
+            return float(np.sum((x[: a.size] - a) ** 2))
+        if grad.size:
+            F, _, dF, _, _ = ev.gradients(x)
+            grad[:] = dF[goal.index] * obj_scale
+        else:
+            F, _ = ev.values(x)
+        val = F[goal.index] if goal.kind == "single" else goal.value(F, x)
+        return float(val * obj_scale) if math.isfinite(val) else 1e30
+
+    def constraints(result, xe, grad):
+        x = xe[:n]
+        if grad.size:
+            _, g, _, dg_rotor, dend = ev.gradients(x)
+            grad[:] = 0.0
+            grad[0, :n] = dg_rotor
+            grad[1, :n] = dend / ev.tol2
+        else:
+            _, g = ev.values(x)
+        c = ev.constraint_values(g)
+        result[:] = np.where(np.isfinite(c), c, 1e30)
+
+    def tcheb_constraints(result, xe, grad):
+        x, alpha = xe[:n], xe[n]
+        if grad.size:
+            F, _, dF, _, _ = ev.gradients(x)
+            grad[:] = 0.0
+            grad[:, :n] = lam[:, None] * dF
+            grad[:, n] = -1.0
+        else:
+            F, _ = ev.values(x)
+        r = lam * (F - O) - alpha
+        result[:] = np.where(np.isfinite(r), r, 1e30)
+
+    algorithm = nlopt.LD_SLSQP if method == "gradient" else nlopt.LN_COBYLA
+    opt = nlopt.opt(algorithm, n + (1 if epigraph else 0))
+    lower, upper = np.zeros(n), np.ones(n)
+    xs = x0
+    if epigraph:
+        alpha0 = float(np.max(lam * (F0 - O))) + 1e-3
+        lower, upper = np.append(lower, -1e3), np.append(upper, 1e3)
+        xs = np.append(x0, alpha0)
+        opt.add_inequality_mconstraint(tcheb_constraints, np.full(3, 1e-8))
+    opt.set_lower_bounds(lower)
+    opt.set_upper_bounds(upper)
+    opt.set_min_objective(objective)
+    opt.add_inequality_mconstraint(constraints, np.full(2, 1e-7))
+    opt.set_maxeval(max_evals)
+    opt.set_maxtime(max_time_s)
+    opt.set_xtol_rel(xtol_rel)
+    opt.set_ftol_rel(ftol_rel)
+    if method == "cobyla":
+        opt.set_initial_step(np.append(np.full(n, 0.05), [0.05] if epigraph else []))
+    status, message = "converged", ""
+    try:
+        opt.optimize(xs)
+        code = opt.last_optimize_result()
+        if code == nlopt.MAXEVAL_REACHED:
+            status = "max_evals"
+        elif code == nlopt.MAXTIME_REACHED:
+            status = "max_time"
+        message = {1: "success", 2: "stopval reached", 3: "ftol reached", 4: "xtol reached"}.get(code, str(code))
+    except Cancelled:
+        status, message = "cancelled", "cancelled by the caller"
+    except nlopt.RoundoffLimited:
+        message = "stopped: roundoff-limited (best point kept)"
+    except (RuntimeError, ValueError) as exc:  # NLopt's generic failure, e.g. a singular SLSQP step
+        message = f"NLopt stopped: {exc}"
+    return _result(ev, status, message, method, t0, x0)
+
+
+def _result(ev: _Evaluator, status, message, method, t0, x0) -> OptimizationResult:
+    (feasible, _, _), x, F, g, U, violation = ev.best
+    if status not in ("cancelled", "diverged") and not feasible:
+        status = "infeasible"
+        message = (message + "; " if message else "") + f"no feasible point found (violation {violation:.3g})"
+    return OptimizationResult(
+        status=status,
+        z=ev.z_of(x),
+        F=F,
+        g=g,
+        U=float(U),
+        max_violation=float(violation),
+        evaluations=ev.evaluations,
+        gradient_evaluations=ev.gradient_evaluations,
+        wall_time_s=time.perf_counter() - t0,
+        optimizer=method,
+        message=message,
+        history={k: np.asarray(v) for k, v in ev.rows.items()},  # per evaluation; "z": (evals, n_dec)
+    )

@@ -1,0 +1,381 @@
+r"""The COP planning pipeline (paper Sec. III-C, Fig. 1; brief Sec. 7).
+
+1. **Preconditioning** (``init``): seeded random interior way-points in the admissible box A,
+   projected onto the constraints (rotor-speed limits along the nominal closed loop; nominal flight
+   ends on the target, by moving the final way-point: the tracking lag is compensated) → a_INIT.
+2. **Single objectives** (``pi``, ``theta``, ``e2log``): minimise F_Π, F_Θ, F_E2LOG each from
+   a_INIT → utopia :math:`F_i^O = F_i(a_i^O)`, payoff table :math:`F_i(a_j^O)`, nadir
+   :math:`F_i^N = \max_j F_i(a_j^O)`.
+3. **SIS**: Tchebycheff with w = (1/2, 1/2, 0), ρ = 1e-4, from a_INIT.
+4. **COP**: w = (1/3, 1/3, 1/3), ρ = 1e-4, from a_INIT.
+5. **Posterior filter**: a_COP is accepted only if U_SIS(a_COP) < U_SIS(a_INIT) and
+   F_E2LOG(a_COP) < F_E2LOG(a_INIT).
+
+Any further (w, ρ) Pareto point reuses the utopia and nadir and is warm-started from the computed
+point whose weights are nearest. Independent stages (step 2) run through an executor passed in
+(``concurrent.futures.Executor``); the pipeline never creates processes itself. A store, when
+given, answers stages computed before (keyed by the problem's content hash) and receives each new
+stage as soon as it finishes, so an interrupted run loses only the stage in flight.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cop_app import tchebycheff as tch
+from cop_app.config import Preset, PresetError, check_target, preset_from_dict
+from cop_app.flight import CompiledFlight, get_flight
+from cop_app.optimize import Goal, OptimizationResult, decision_bounds, optimize
+
+STAGES = ("init", "pi", "theta", "e2log", "sis", "cop")
+SINGLE_STAGES = ("pi", "theta", "e2log")
+SIS_WEIGHTS = (0.5, 0.5, 0.0)
+COP_WEIGHTS = (1 / 3, 1 / 3, 1 / 3)
+STAGE_LABELS = {
+    "init": "INIT",
+    "pi": "min F_Pi",
+    "theta": "min F_Theta",
+    "e2log": "min F_E2LOG",
+    "sis": "SIS",
+    "cop": "COP",
+}
+
+Progress = Callable[[str, int, float], None]
+"""progress(stage, evaluation, cost): called after every objective evaluation."""
+
+
+@dataclass
+class StageResult:
+    """One stage's optimisation and what it was asked to do."""
+
+    name: str
+    result: OptimizationResult
+    weights: tuple[float, ...] | None = None
+    rho: float | None = None
+    accepted: bool = True
+    point_id: int | None = None
+
+    @property
+    def F(self) -> np.ndarray:
+        return self.result.F
+
+    @property
+    def z(self) -> np.ndarray:
+        return self.result.z
+
+    def to_payload(self) -> dict:
+        return {
+            "name": self.name,
+            "result": self.result.to_payload(),
+            "weights": None if self.weights is None else list(self.weights),
+            "rho": self.rho,
+            "accepted": self.accepted,
+        }
+
+    @classmethod
+    def from_payload(cls, d: dict, point_id: int | None = None) -> StageResult:
+        w = d.get("weights")
+        return cls(
+            name=d["name"],
+            result=OptimizationResult.from_payload(d["result"]),
+            weights=None if w is None else tuple(w),
+            rho=d.get("rho"),
+            accepted=bool(d.get("accepted", True)),
+            point_id=point_id,
+        )
+
+
+@dataclass
+class PlanResult:
+    """Everything a planning run produced."""
+
+    preset: Preset
+    problem_key: str
+    target: np.ndarray
+    stages: dict[str, StageResult]
+    utopia: np.ndarray
+    nadir: np.ndarray
+    payoff: np.ndarray
+    """(3, 3): row j = stage a_j^O (pi, theta, e2log), column i = F_i."""
+    cop_accepted: bool
+    wall_time_s: float
+    from_store: list[str] = field(default_factory=list)
+
+    @property
+    def start(self) -> np.ndarray:
+        return np.asarray(self.preset.trajectory.start, float)
+
+    @property
+    def ok(self) -> bool:
+        return all(s.result.ok for s in self.stages.values())
+
+    def u_sis(self, F) -> float:
+        """U_SIS of objective values F (the posterior filter's measure)."""
+        return tch.tchebycheff(F, self.utopia, self.nadir, SIS_WEIGHTS, 1e-4, self.preset.planning.rho_normalised)
+
+
+def problem_for(preset: Preset, target=None) -> Preset:
+    """The preset with its target fixed (validated against the admissible box)."""
+    tgt = preset.trajectory.resolved_target() if target is None else np.asarray(target, float)
+    if tgt.shape == (3,):
+        tgt = np.append(tgt, 0.0)
+    check_target(preset, tgt, name="target")
+    d = preset.to_dict()
+    d["trajectory"]["target"] = [float(v) for v in tgt]
+    return preset_from_dict(d)
+
+
+def initial_guess(preset: Preset, flight: CompiledFlight) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded random interior way-points (and zero end offset): (z, x in scaled [0, 1] units).
+
+    Way-points are drawn uniformly in the part of the box A that lies within ``init_spread`` of
+    the straight line from start to target (1 = the whole box, the paper's literal setting).
+    """
+    s = flight.structure
+    lo, hi = decision_bounds(flight)
+    start, target = np.asarray(preset.trajectory.start, float), preset.trajectory.resolved_target()
+    n, n_jc = s.pieces, preset.trajectory.n_jc
+    line = np.zeros((n - 1, 4, n_jc))
+    for i in range(1, n):
+        line[i - 1, :, 0] = start + (target - start) * i / n
+    line[:, :, 1] = (target - start) / preset.trajectory.duration_s
+    x_line = np.clip((np.append(line.ravel(), np.zeros(3)) - lo) / (hi - lo), 0, 1)
+    rng = np.random.default_rng(preset.planning.seed)
+    x = x_line + preset.planning.init_spread * (rng.uniform(0, 1, lo.size) - x_line)
+    x[-3:] = 0.5  # no end offset
+    return lo + (hi - lo) * x, x
+
+
+def _limits(preset: Preset, method: str | None) -> dict:
+    p = preset.planning
+    return {
+        "method": method or p.optimizer,
+        "max_evals": p.max_evals,
+        "max_time_s": p.max_time_s,
+        "xtol_rel": p.xtol_rel,
+        "ftol_rel": p.ftol_rel,
+    }
+
+
+def run_stage(
+    preset_dict: dict,
+    name: str,
+    goal: Goal,
+    z0: np.ndarray,
+    limits: dict,
+    progress: Progress | None = None,
+    cancel: Callable[[], bool] | None = None,
+) -> StageResult:
+    """Run one stage; top-level and picklable so that an executor's worker can run it."""
+    preset = preset_from_dict(preset_dict)
+    flight = get_flight(preset)
+    start, target = np.asarray(preset.trajectory.start, float), preset.trajectory.resolved_target()
+    res = optimize(flight, goal, z0, start, target, cancel=cancel, progress=progress, label=name, **limits)
+    return StageResult(
+        name=name,
+        result=res,
+        weights=goal.weights if goal.kind == "tchebycheff" else None,
+        rho=goal.rho if goal.kind == "tchebycheff" else None,
+    )
+
+
+def precondition(preset: Preset, *, method: str | None = None, progress=None, cancel=None) -> StageResult:
+    """Stage 1: random way-points projected onto the rotor-limit and end-on-target constraints."""
+    flight = get_flight(preset)
+    z_rand, x_rand = initial_guess(preset, flight)
+    limits = _limits(preset, method)
+    limits["max_evals"] = preset.planning.precondition_max_evals
+    goal = Goal("feasibility", anchor=tuple(x_rand[:-3]))
+    return run_stage(preset.to_dict(), "init", goal, z_rand, limits, progress, cancel)
+
+
+def _payoff(flight: CompiledFlight, preset: Preset, singles: dict[str, StageResult]) -> np.ndarray:
+    return np.array([singles[n].F for n in SINGLE_STAGES])
+
+
+def plan(
+    preset: Preset,
+    *,
+    target=None,
+    method: str | None = None,
+    executor: Executor | None = None,
+    store=None,
+    progress: Progress | None = None,
+    cancel: Callable[[], bool] | None = None,
+    stages: tuple[str, ...] = STAGES,
+) -> PlanResult:
+    """Run (or load from ``store``) the whole pipeline for one target."""
+    t0 = time.perf_counter()
+    problem = problem_for(preset, target)
+    if method is not None:
+        problem = problem.with_changes(planning={"optimizer": method})
+    key = problem.problem_key()
+    flight = get_flight(problem)
+    pd = problem.to_dict()
+    limits = _limits(problem, None)
+    done: dict[str, StageResult] = {}
+    from_store: list[str] = []
+    if store is not None:
+        store.put_problem(key, pd)
+        for name in stages:
+            payload = store.get_stage(key, name)
+            if payload is not None:
+                done[name] = StageResult.from_payload(payload)
+                from_store.append(name)
+
+    def finish(stage: StageResult) -> StageResult:
+        done[stage.name] = stage
+        if store is not None:
+            store.put_stage(key, stage.name, stage.to_payload())
+        if progress is not None:
+            progress(stage.name, -1, stage.result.U)  # -1: stage finished
+        return stage
+
+    if "init" not in done:
+        finish(precondition(problem, progress=progress, cancel=cancel))
+    init = done["init"]
+    z_init = init.z
+
+    todo = [n for n in SINGLE_STAGES if n not in done]
+    goals = {n: Goal("single", index=i) for i, n in enumerate(SINGLE_STAGES)}
+    if executor is not None and len(todo) > 1:
+        futures = {n: executor.submit(run_stage, pd, n, goals[n], z_init, limits) for n in todo}
+        for n in todo:
+            finish(futures[n].result())
+    else:
+        for n in todo:
+            finish(run_stage(pd, n, goals[n], z_init, limits, progress, cancel))
+
+    payoff = _payoff(flight, problem, done)
+    utopia = np.diag(payoff).copy()
+    nadir = payoff.max(axis=0)
+    rho = problem.planning.rho
+    for name, weights in (("sis", SIS_WEIGHTS), ("cop", COP_WEIGHTS)):
+        if name in stages and name not in done:
+            goal = Goal(
+                "tchebycheff",
+                weights=weights,
+                utopia=tuple(utopia),
+                nadir=tuple(nadir),
+                rho=rho,
+                normalised=problem.planning.rho_normalised,
+            )
+            finish(run_stage(pd, name, goal, z_init, limits, progress, cancel))
+
+    result = PlanResult(
+        preset=problem,
+        problem_key=key,
+        target=problem.trajectory.resolved_target(),
+        stages=done,
+        utopia=utopia,
+        nadir=nadir,
+        payoff=payoff,
+        cop_accepted=False,
+        wall_time_s=time.perf_counter() - t0,
+        from_store=from_store,
+    )
+    if "cop" in done:
+        cop = done["cop"]
+        if not cop.result.message.startswith("posterior filter"):
+            cop = posterior_filter(result, cop)
+            done["cop"] = cop
+            if store is not None:
+                store.put_stage(key, "cop", cop.to_payload())
+        result.cop_accepted = cop.accepted
+    return result
+
+
+def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
+    """The paper's posterior preference on a COP run's cost history (Sec. III-C).
+
+    Among the run's feasible iterates, keep those with U_SIS < U_SIS(a_INIT) and
+    F_E2LOG < F_E2LOG(a_INIT); a_COP is the one of them with the lowest COP utility. If none
+    qualifies, the run's optimum is kept and marked rejected (``accepted = False``).
+    """
+    init, h = result.stages["init"], stage.result.history
+    F_hist = np.column_stack([h["F_Pi"], h["F_Theta"], h["F_E2LOG"]])
+    u_sis = np.array([result.u_sis(F) for F in F_hist])
+    ok = h["feasible"].astype(bool) & (u_sis < result.u_sis(init.F)) & (F_hist[:, 2] < init.F[2])
+    res = stage.result
+    if not ok.any() or not res.ok:
+        res = dataclasses.replace(
+            res, message="posterior filter: no iterate improves both U_SIS and F_E2LOG on INIT; " + res.message
+        )
+        return dataclasses.replace(stage, result=res, accepted=False)
+    k = int(np.flatnonzero(ok)[np.argmin(h["U"][ok])])
+    flight = get_flight(result.preset)
+    z = h["z"][k]
+    F, g = flight.objectives(z, result.start, result.target)
+    res = dataclasses.replace(
+        res,
+        z=z,
+        F=F,
+        g=g,
+        U=float(h["U"][k]),
+        message=f"posterior filter: iterate {k + 1} of {len(h['U'])} (run stopped: {res.message})",
+    )
+    return dataclasses.replace(stage, result=res, accepted=True)
+
+
+def computed_points(result: PlanResult, store=None) -> list[StageResult]:
+    """All stages with weights (single stages count as unit weights) plus stored user points."""
+    pts = []
+    for i, n in enumerate(SINGLE_STAGES):
+        if n in result.stages:
+            st = result.stages[n]
+            pts.append(StageResult(n, st.result, tuple(np.eye(3)[i]), None, st.accepted))
+    for n in ("sis", "cop"):
+        if n in result.stages:
+            pts.append(result.stages[n])
+    if store is not None:
+        for payload in store.list_points(result.problem_key):
+            pts.append(StageResult.from_payload(payload, point_id=payload["id"]))
+    return pts
+
+
+def pareto_point(
+    result: PlanResult,
+    weights,
+    rho: float | None = None,
+    *,
+    method: str | None = None,
+    store=None,
+    progress: Progress | None = None,
+    cancel: Callable[[], bool] | None = None,
+    normalised: bool | None = None,
+) -> StageResult:
+    """A new (w, ρ) Pareto point from the cached utopia and nadir, warm-started nearby."""
+    w = tch.validate_weights(weights)
+    rho = tch.validate_rho(result.preset.planning.rho if rho is None else rho)
+    if result.utopia is None or len(result.utopia) != 3:
+        raise PresetError("pareto point: the plan has no utopia/nadir points yet")
+    problem = result.preset
+    if method is not None:
+        problem = problem.with_changes(planning={"optimizer": method})
+    candidates = [p for p in computed_points(result, store) if p.weights is not None and p.result.ok]
+    if candidates:
+        nearest = min(candidates, key=lambda p: float(np.linalg.norm(np.asarray(p.weights) - w)))
+        z0 = nearest.z
+    else:
+        z0 = result.stages["init"].z
+    norm = problem.planning.rho_normalised if normalised is None else normalised
+    goal = Goal(
+        "tchebycheff",
+        weights=tuple(w),
+        utopia=tuple(result.utopia),
+        nadir=tuple(result.nadir),
+        rho=rho,
+        normalised=norm,
+    )
+    stage = run_stage(problem.to_dict(), "point", goal, z0, _limits(problem, None), progress, cancel)
+    init = result.stages["init"]
+    stage.accepted = bool(stage.result.ok and result.u_sis(stage.F) < result.u_sis(init.F) and stage.F[2] < init.F[2])
+    if store is not None:
+        stage.point_id = store.add_point(result.problem_key, stage.to_payload())
+    return stage
