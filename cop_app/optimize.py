@@ -157,12 +157,9 @@ class _Evaluator:
         key = x.tobytes()
         if self._key_grad != key:
             F, g = self.values(x)
-            seeds = np.zeros((7, 5))
-            seeds[0, 0] = seeds[1, 1] = seeds[2, 2] = seeds[3, 3] = 1.0
-            seeds[4:7, 4] = 2.0 * g[1:4]
-            _, _, rows = self.flight.vjp(self.z_of(x), self.start, self.target, seeds)
-            rows = rows * self.span  # chain rule to the scaled variables
-            self._grads = (F, g, rows[0:3], rows[3], rows[4])
+            _, _, J = self.flight.jacobian(self.z_of(x), self.start, self.target)
+            J = J * self.span  # chain rule to the scaled variables
+            self._grads = (F, g, J[0:3], J[3], 2.0 * g[1:4] @ J[4:7])
             self._key_grad = key
             self.gradient_evaluations += 1
         return self._grads

@@ -1,0 +1,525 @@
+"""The dashboard's actions: every user request, and where each job's results go.
+
+:class:`Studio` owns the server-wide :class:`~cop_app.app.state.AppState`, the
+:class:`~cop_app.app.jobs.JobManager` and the :class:`~cop_app.store.ResultStore`. A user action
+(plan, compute a point, select, cancel, change preset or target) is one method; numerical work is
+submitted to the worker pool, and its results come back through the job callbacks, which write
+the store (only this process writes it) and then the state, and finally tell the listeners
+(the drawing thread) which parts of the page changed.
+
+Loading a problem (start, preset or target change) reads everything computed before from the
+store: stages, user points, trajectories (blobs ``traj-<name>``) and evaluations (blobs
+``eval-<name>``). When every stage is there the plan is rebuilt in-process by
+``pipeline.plan(problem, store=store)``, which answers from the store (it only loads the cached
+compiled library); otherwise, and for any missing trajectory, a worker does it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from cop_app import pipeline, tchebycheff
+from cop_app.app import workers as worker_fns
+from cop_app.app.jobs import JobEvent, JobManager, JobSpec
+from cop_app.app.state import (
+    RHO_LOG10_RANGE,
+    AppState,
+    JobStatus,
+    StageProgress,
+    point_name,
+    simplex_rescale,
+)
+from cop_app.config import PresetError, load_preset
+from cop_app.pipeline import STAGES, PlanResult, StageResult
+from cop_app.plots import kind_label
+from cop_app.store import ResultStore, StoreError
+
+log = logging.getLogger(__name__)
+
+AUTO_DEBOUNCE_S = 0.4
+"""A weight or ρ change computes a point once the slider rested this long (coalesces a drag)."""
+
+PARTS = ("problem", "status", "progress", "points", "selection", "scene", "plots", "weights", "error")
+"""Parts of the page a change can concern (the listeners redraw only those)."""
+
+Listener = Callable[[set[str]], None]
+
+
+def _trajectory_blob(name: str) -> str:
+    return f"traj-{name}"
+
+
+def _evaluation_blob(name: str) -> str:
+    return f"eval-{name}"
+
+
+class Studio:
+    """Server-side application: state, jobs, store, and the actions on them.
+
+    Args:
+        preset: preset to load first (a name from ``presets/``).
+        workers: processes of the worker pool.
+        store: result store file (``None``: :func:`cop_app.store.default_store_path`).
+        warm_up: start the workers right away and load the compiled flight in them.
+    """
+
+    def __init__(self, preset: str = "demo", *, workers: int = 2, store: str | None = None, warm_up: bool = True):
+        self.store = ResultStore(store)
+        self._listeners: list[Listener] = []
+        self._listeners_lock = threading.Lock()
+        self.jobs = JobManager(workers, on_event=self._on_job_event)
+        self.state: AppState = self._read_problem(load_preset(preset), None, previous=None)
+        self._after_load()
+        if warm_up:
+            for _ in range(workers):
+                self.jobs.run(JobSpec(worker_fns.warmup, (self.state.problem.to_dict(),), label="warm-up"), "warm-up")
+
+    # ------------------------------------------------------------------ listeners
+    def subscribe(self, listener: Listener) -> None:
+        """Call ``listener(parts)`` after every change (from whatever thread made it)."""
+        with self._listeners_lock:
+            self._listeners.append(listener)
+
+    def _changed(self, *parts: str) -> None:
+        with self.state.lock:
+            self.state.touch()
+        with self._listeners_lock:
+            listeners = list(self._listeners)
+        for listener in listeners:
+            try:
+                listener(set(parts))
+            except Exception:  # noqa: BLE001 - drawing must not break the actions
+                log.exception("state listener failed")
+
+    # ------------------------------------------------------------------ loading
+    def _read_problem(self, preset, target, previous: AppState | None) -> AppState:
+        """A fresh state for ``preset`` at ``target`` with everything the store holds for it."""
+        problem = pipeline.problem_for(preset, target)
+        key = problem.problem_key()
+        state = AppState(
+            preset_name=preset.name,
+            preset=preset,
+            problem=problem,
+            problem_key=key,
+            target=problem.trajectory.resolved_target(),
+        )
+        if previous is not None:
+            state.lock = previous.lock
+            state.weights, state.log10_rho, state.auto_compute = (
+                previous.weights,
+                previous.log10_rho,
+                previous.auto_compute,
+            )
+            state.shown, state.jobs, state.version = set(previous.shown), previous.jobs, previous.version
+        for name in STAGES:
+            payload = self._safe(self.store.get_stage, key, name)
+            if payload is not None:
+                state.stages[name] = StageResult.from_payload(payload)
+        for payload in self._safe(self.store.list_points, key) or []:
+            state.points[point_name(payload["id"])] = StageResult.from_payload(payload, point_id=payload["id"])
+        blobs = set(self._safe(self.store.list_blobs, key) or [])
+        for name in state.names():
+            if _trajectory_blob(name) in blobs:
+                payload = self._safe(self.store.get_blob, key, _trajectory_blob(name))
+                if payload is not None:
+                    state.trajectories[name] = payload
+            if _evaluation_blob(name) in blobs:
+                payload = self._safe(self.store.get_blob, key, _evaluation_blob(name))
+                if payload is not None:
+                    state.evaluations[name] = payload
+        if all(n in state.stages for n in STAGES) and self._compiled(problem):
+            try:
+                state.plan = pipeline.plan(problem, store=self.store)  # answered from the store
+                state.stages.update(state.plan.stages)
+            except Exception as exc:  # noqa: BLE001 - shown, and the worker path still works
+                log.exception("rebuilding the plan from the store failed")
+                state.error = f"could not rebuild the stored plan: {exc}"
+        state.selected = next((n for n in ("cop", "sis", "init") if n in state.stages), None)
+        if state.points and state.selected is None:
+            state.selected = list(state.points)[-1]
+        n_points = len(state.points)
+        if state.plan is not None:
+            state.message = f"Loaded from the store: all {len(STAGES)} stages and {n_points} point(s)."
+        elif state.stages:
+            state.message = f"{len(state.stages)} of {len(STAGES)} stages in the store: press Plan to finish."
+        else:
+            state.message = "Nothing computed yet for this problem: press Plan."
+        return state
+
+    def _safe(self, fn, *args):
+        try:
+            return fn(*args)
+        except StoreError as exc:
+            log.warning("%s", exc)
+            return None
+
+    @staticmethod
+    def _compiled(problem) -> bool:
+        """Whether the compiled flight library of the problem's structure is cached."""
+        from cop_app.flight import FlightStructure, library_paths
+
+        return all(p.is_file() for p in library_paths(FlightStructure(problem).structure_key()).values())
+
+    def _after_load(self) -> None:
+        """Jobs a freshly loaded problem needs: the plan (from memory), trajectories, evaluations."""
+        with self.state.lock:
+            complete = self.state.plan is not None
+            all_stages = all(n in self.state.stages for n in STAGES)
+        if all_stages and not complete:
+            self.request_plan()  # every stage known: the worker only reassembles the plan
+        self.request_trajectories()
+        self.request_evaluations()
+
+    def load_problem(self, preset_name: str, target=None) -> str:
+        """Switch to a preset (and target; ``None``: the preset's own). Returns an error text or ""."""
+        try:
+            preset = load_preset(preset_name)
+            new = self._read_problem(preset, target, previous=self.state)
+        except PresetError as exc:
+            with self.state.lock:
+                self.state.target_error = str(exc)
+            self._changed("problem", "error")
+            return str(exc)
+        with self.state.lock:
+            self.state = new
+        self._changed(*PARTS)
+        self._after_load()
+        return ""
+
+    def set_target(self, target) -> str:
+        """Plan for a custom target (x, y, z [m], yaw [rad]); returns the validation error or ""."""
+        with self.state.lock:
+            name = self.state.preset_name
+        return self.load_problem(name, np.asarray(target, dtype=float))
+
+    # ------------------------------------------------------------------ choices
+    def select(self, name: str) -> None:
+        with self.state.lock:
+            if name not in self.state.names() or name == self.state.selected:
+                return
+            self.state.selected = name
+        self._changed("selection", "scene", "plots", "points")
+        self.request_evaluations()
+
+    def set_shown(self, name: str, shown: bool) -> None:
+        with self.state.lock:
+            if (name in self.state.shown) == bool(shown):
+                return
+            (self.state.shown.add if shown else self.state.shown.discard)(name)
+        self._changed("scene", "plots", "selection")
+        if shown:
+            self.request_evaluations()
+
+    def set_weight(self, index: int, value: float) -> tuple[float, float, float]:
+        """Move one weight; the others rescale proportionally (simplex). Auto-computes if enabled."""
+        with self.state.lock:
+            self.state.weights = simplex_rescale(self.state.weights, index, value)
+            weights, auto = self.state.weights, self.state.auto_compute and self.state.plan is not None
+        self._changed("weights")
+        if auto:
+            self.request_point(debounce_s=AUTO_DEBOUNCE_S)
+        return weights
+
+    def set_log10_rho(self, value: float) -> float:
+        lo, hi = RHO_LOG10_RANGE
+        with self.state.lock:
+            self.state.log10_rho = float(min(max(value, lo), hi))
+            rho, auto = self.state.rho, self.state.auto_compute and self.state.plan is not None
+        self._changed("weights")
+        if auto:
+            self.request_point(debounce_s=AUTO_DEBOUNCE_S)
+        return rho
+
+    def set_auto_compute(self, on: bool) -> None:
+        with self.state.lock:
+            self.state.auto_compute = bool(on)
+        self._changed("weights")
+
+    # ------------------------------------------------------------------ jobs
+    def _is_current(self, key: str) -> bool:
+        with self.state.lock:
+            return self.state.problem_key == key
+
+    def _fail(self, text: str) -> None:
+        with self.state.lock:
+            self.state.error = text
+        self._changed("status", "error")
+
+    def request_plan(self) -> None:
+        """The full pipeline for the current problem (stages in the store are not recomputed)."""
+        with self.state.lock:
+            problem, key = self.state.problem, self.state.problem_key
+            self.state.error = ""
+        written: set[tuple[str, str]] = set()
+
+        def put_stage(name: str, payload: dict) -> None:
+            self.store.put_stage(key, name, payload)
+            if self._is_current(key):
+                with self.state.lock:
+                    self.state.stages[name] = StageResult.from_payload(payload)
+                self._changed("points", "progress", "scene", "plots")
+
+        def put_trajectory(name: str, payload: dict) -> None:
+            if ("traj", name) in written:
+                return
+            written.add(("traj", name))
+            self.store.put_blob(key, _trajectory_blob(name), payload)
+            if self._is_current(key):
+                with self.state.lock:
+                    self.state.trajectories[name] = payload
+                self._changed("scene", "selection")
+
+        def on_message(msg: tuple) -> None:
+            if msg[0] == "progress" and self._is_current(key):
+                _, stage, evaluation, cost = msg
+                with self.state.lock:
+                    self.state.progress[stage] = StageProgress(max(evaluation, 0), cost, evaluation == -1)
+                self._changed("progress")
+            elif msg[0] == "stage":
+                written.add(("stage", msg[1]))
+                put_stage(msg[1], msg[2])
+            elif msg[0] == "trajectory":
+                put_trajectory(msg[1], msg[2])
+
+        def on_done(result: dict) -> None:
+            for name, payload in result.get("stages", {}).items():
+                if ("stage", name) not in written:
+                    put_stage(name, payload)
+            for name, payload in result.get("trajectories", {}).items():
+                put_trajectory(name, payload)
+            if result["status"] != "done":
+                if self._is_current(key):
+                    with self.state.lock:
+                        self.state.message = "Plan cancelled: finished stages are kept in the store."
+                    self._changed("status", "progress")
+                return
+            stages = {n: StageResult.from_payload(p) for n, p in result["all_stages"].items()}
+            plan = PlanResult(
+                preset=problem,
+                problem_key=key,
+                target=problem.trajectory.resolved_target(),
+                stages=stages,
+                utopia=np.asarray(result["utopia"]),
+                nadir=np.asarray(result["nadir"]),
+                payoff=np.asarray(result["payoff"]),
+                cop_accepted=bool(result["cop_accepted"]),
+                wall_time_s=float(result["wall_time_s"]),
+            )
+            if self._is_current(key):
+                with self.state.lock:
+                    self.state.plan = plan
+                    self.state.stages.update(stages)
+                    if self.state.selected is None:
+                        self.state.selected = "cop"
+                    verdict = "accepted" if plan.cop_accepted else "rejected"
+                    self.state.message = (
+                        f"Plan done in {plan.wall_time_s:.1f} s; COP {verdict} by the posterior filter."
+                    )
+                self._changed(*PARTS)
+                self.request_trajectories()
+                self.request_evaluations()
+
+        def build() -> JobSpec:
+            cached = {n: p for n in STAGES if (p := self._safe(self.store.get_stage, key, n)) is not None}
+            blobs = set(self._safe(self.store.list_blobs, key, "traj-") or [])
+            have = [n for n in STAGES if _trajectory_blob(n) in blobs]
+            self.store.put_problem(key, problem.to_dict())
+            return JobSpec(
+                worker_fns.run_plan,
+                (problem.to_dict(), cached, have),
+                label=f"plan {problem.name}",
+                on_message=on_message,
+                on_done=on_done,
+                on_error=self._fail,
+            )
+
+        self.jobs.submit("plan", build, label=f"plan {problem.name}")
+
+    def request_point(self, weights=None, rho: float | None = None, *, debounce_s: float = 0.0) -> bool:
+        """A (w, ρ) Pareto point from the finished plan (default: the current sliders). False if refused."""
+        with self.state.lock:
+            plan, problem, key = self.state.plan, self.state.problem, self.state.problem_key
+            w = self.state.weights if weights is None else tuple(float(v) for v in weights)
+            r = self.state.rho if rho is None else float(rho)
+        if plan is None:
+            self._fail("Plan first: a Pareto point needs the utopia and nadir of a finished plan.")
+            return False
+        try:
+            w = tuple(float(v) for v in tchebycheff.validate_weights(w))
+            r = tchebycheff.validate_rho(r)
+        except PresetError as exc:
+            self._fail(str(exc))
+            return False
+        label = f"point w=({w[0]:.2f}, {w[1]:.2f}, {w[2]:.2f}) ρ={r:.1e}"
+
+        def on_message(msg: tuple) -> None:
+            if msg[0] == "progress" and self._is_current(key):
+                with self.state.lock:
+                    self.state.progress["point"] = StageProgress(max(msg[2], 0), msg[3], msg[2] == -1)
+                self._changed("progress")
+
+        def on_done(result: dict) -> None:
+            if result["status"] in ("cancelled", "error"):
+                if self._is_current(key):
+                    with self.state.lock:
+                        if result["status"] == "error":
+                            self.state.error = result["message"]
+                        else:
+                            self.state.message = "Point cancelled."
+                        self.state.progress.pop("point", None)
+                    self._changed("status", "progress", "error")
+                return
+            point_id = self.store.add_point(key, result["stage"])
+            name = point_name(point_id)
+            self.store.put_blob(key, _trajectory_blob(name), result["trajectory"])
+            if not self._is_current(key):
+                return
+            stage = StageResult.from_payload(result["stage"], point_id=point_id)
+            with self.state.lock:
+                self.state.points[name] = stage
+                self.state.trajectories[name] = result["trajectory"]
+                self.state.selected = name
+                self.state.progress.pop("point", None)
+                filt = "accepted" if stage.accepted else "rejected"
+                self.state.message = f"{kind_label(name)}: {stage.result.status}, {filt} by the posterior filter."
+            self._changed("points", "selection", "scene", "plots", "status", "progress")
+            self.request_evaluations()
+
+        def build() -> JobSpec:
+            stages = {n: s.to_payload() for n, s in plan.stages.items()}
+            points = self._safe(self.store.list_points, key) or []
+            return JobSpec(
+                worker_fns.run_point,
+                (problem.to_dict(), stages, points, w, r),
+                label=label,
+                on_message=on_message,
+                on_done=on_done,
+                on_error=self._fail,
+            )
+
+        with self.state.lock:
+            self.state.error = ""
+        self.jobs.submit("point", build, debounce_s=debounce_s, label=label)
+        return True
+
+    def request_trajectories(self) -> None:
+        """Nominal flights of every known trajectory that has none yet."""
+        self._request_items(
+            "trajectory",
+            worker_fns.run_trajectories,
+            AppState.missing_trajectories,
+            _trajectory_blob,
+            "trajectories",
+            ("scene", "selection"),
+        )
+
+    def request_evaluations(self) -> None:
+        """Tracking and estimation evaluations of the compared trajectories that have none yet."""
+        self._request_items(
+            "evaluation",
+            worker_fns.run_evaluations,
+            AppState.missing_evaluations,
+            _evaluation_blob,
+            "evaluations",
+            ("plots", "status"),
+        )
+
+    def _request_items(self, kind, fn, missing, blob_name, attr, parts) -> None:
+        with self.state.lock:
+            problem, key = self.state.problem, self.state.problem_key
+        done: set[str] = set()
+
+        def put(name: str, payload: dict) -> None:
+            if name in done:
+                return
+            done.add(name)
+            self.store.put_blob(key, blob_name(name), payload)
+            if self._is_current(key):
+                with self.state.lock:
+                    getattr(self.state, attr)[name] = payload
+                    self.state.progress.pop(kind, None)
+                self._changed(*parts)
+
+        def on_message(msg: tuple) -> None:
+            if msg[0] == "started" and self._is_current(key):
+                with self.state.lock:
+                    self.state.jobs[kind] = JobStatus("running", kind_label(msg[1]))
+                self._changed("status")
+            elif msg[0] in ("trajectory", "evaluation"):
+                put(msg[1], msg[2])
+
+        def on_done(result: dict) -> None:
+            for name, payload in result.get(attr, {}).items():
+                put(name, payload)
+
+        def build() -> JobSpec | None:
+            if not self._is_current(key):
+                return None
+            with self.state.lock:
+                items = {n: np.asarray(z) for n, z in missing(self.state).items()}
+            if not items:
+                return None
+            return JobSpec(
+                fn,
+                (problem.to_dict(), items),
+                label=f"{kind}: {', '.join(map(kind_label, items))}",
+                on_message=on_message,
+                on_done=on_done,
+                on_error=self._fail,
+            )
+
+        with self.state.lock:
+            if not missing(self.state):
+                return
+        self.jobs.submit(kind, build, label=kind)
+
+    def request_export(self, name: str, fmt: str, deliver: Callable[[str, bytes], None]) -> bool:
+        """The file of trajectory ``name`` in ``fmt`` ("csv" or "poly"), delivered to ``deliver``."""
+        with self.state.lock:
+            result, problem = self.state.result_of(name), self.state.problem
+        if result is None:
+            self._fail(f"export: no trajectory {name!r}")
+            return False
+        self.jobs.run(
+            JobSpec(
+                worker_fns.run_export,
+                (problem.to_dict(), np.asarray(result.z), fmt, name),
+                label=f"export {name}",
+                on_done=lambda r: deliver(r["filename"], r["data"]),
+                on_error=self._fail,
+            ),
+            kind="export",
+        )
+        return True
+
+    def cancel(self, kinds: Iterable[str] | None = ("plan", "point", "evaluation", "trajectory")) -> list[str]:
+        """Cooperative cancel of the running jobs and drop of the waiting requests."""
+        hit = self.jobs.cancel(None if kinds is None else tuple(kinds))
+        with self.state.lock:
+            self.state.message = "Cancelling: " + ", ".join(hit) if hit else "Nothing to cancel."
+        self._changed("status")
+        return hit
+
+    # ------------------------------------------------------------------ job events
+    def _on_job_event(self, event: JobEvent) -> None:
+        if event.kind in ("warm-up", "direct"):
+            return
+        with self.state.lock:
+            if event.what == "pool-replaced":
+                self.state.message = "A worker process died; the worker pool was restarted."
+            elif event.kind != "pool":
+                self.state.jobs[event.kind] = JobStatus(event.what, event.label or event.message)
+                if event.what == "failed":
+                    self.state.error = event.message
+                if event.kind == "plan" and event.what == "started":
+                    self.state.progress = {k: v for k, v in self.state.progress.items() if k not in STAGES}
+        self._changed("status", "error" if event.what == "failed" else "status")
+
+    def close(self) -> None:
+        """Stop the workers and close the store."""
+        self.jobs.shutdown()
+        self.store.close()

@@ -1,0 +1,409 @@
+"""Background jobs of the dashboard: a spawn-context process pool with one coalescing slot per kind.
+
+A *kind* (``"plan"``, ``"point"``, ``"evaluation"``, ...) runs at most one job at a time, and keeps
+at most one request waiting (a queue of depth 1): a newer request replaces the waiting one, the
+running job is never restarted. A request may be *debounced*: it waits until no newer request of
+its kind came for ``debounce_s`` (a slider drag fires dozens of updates; only the last one runs).
+A request is a ``build()`` callable returning the :class:`JobSpec` *when the job starts*, so it
+sees the state of that moment (e.g. what is still left to evaluate).
+
+* **Workers** are a ``ProcessPoolExecutor`` of the ``spawn`` context (forked workers would inherit
+  the server's listening socket). Worker functions are top-level (:mod:`cop_app.app.workers`).
+* **Cancel** is cooperative: each job gets a ``multiprocessing.Manager`` Event; the worker sees it
+  as a ``cancel()`` callable that the optimiser polls at every objective evaluation.
+* **Progress** and partial results travel through a Manager queue; a relay thread hands them to
+  the job's ``on_message`` in the server (never after the job's ``on_done``).
+* **Crash recovery**: a worker that dies (e.g. SIGKILL) breaks the pool; every job in it reports
+  an error through ``on_error``, the pool is replaced and waiting requests run on the new one.
+
+One dispatcher thread starts jobs and runs their completion callbacks, in order.
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+WORKER_NICE = 5
+"""Workers run at a lower CPU priority than the server, which keeps the UI responsive."""
+
+
+@dataclass
+class JobSpec:
+    """One job: a top-level worker function, its arguments, and where its results go.
+
+    ``fn(*args, cancel=..., emit=..., **kwargs)`` runs in a worker; ``on_message(msg)`` receives
+    every tuple it emits, ``on_done(result)`` its return value, ``on_error(text)`` a failure
+    (exception in the worker, or a worker process that died). Callbacks run in the server.
+    """
+
+    fn: Callable[..., Any]
+    args: tuple = ()
+    kwargs: dict = field(default_factory=dict)
+    label: str = ""
+    on_message: Callable[[tuple], None] | None = None
+    on_done: Callable[[Any], None] | None = None
+    on_error: Callable[[str], None] | None = None
+
+
+@dataclass
+class JobEvent:
+    """A change of a job kind's state, for status displays: queued, started, done, failed,
+    cancelled (a waiting request dropped by Cancel), superseded (replaced by a newer request),
+    pool-replaced (after a crash)."""
+
+    kind: str
+    what: str
+    job_id: int | None = None
+    label: str = ""
+    message: str = ""
+
+
+@dataclass
+class _Job:
+    job_id: int
+    kind: str
+    spec: JobSpec
+    cancel_event: Any
+    future: Future | None = None
+    executor: ProcessPoolExecutor | None = None
+    finished: bool = False
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    started_at: float = field(default_factory=time.monotonic)
+
+
+@dataclass
+class _Request:
+    build: Callable[[], JobSpec | None]
+    due: float
+    label: str
+
+
+def _init_worker() -> None:
+    """Worker start: one BLAS thread (2 shared cores), lower priority than the server."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:  # pragma: no cover - not permitted on some systems
+        pass
+
+
+def _run_in_worker(fn, job_id: int, queue, cancel_event, args: tuple, kwargs: dict):
+    """Entry point in the worker: wire ``cancel`` and ``emit`` to the Manager event and queue."""
+
+    def emit(message: tuple) -> None:
+        queue.put((job_id, message))
+
+    def cancel() -> bool:
+        return cancel_event.is_set()
+
+    return fn(*args, cancel=cancel, emit=emit, **kwargs)
+
+
+class JobManager:
+    """Process pool, one coalescing request slot per job kind, cancel, progress relay, crash recovery.
+
+    Args:
+        workers: processes in the pool.
+        on_event: called (from the manager's threads) with every :class:`JobEvent`.
+
+    Attributes:
+        starts: ``collections.Counter`` of jobs started per kind (what the coalescing saves shows here).
+    """
+
+    def __init__(self, workers: int = 2, *, on_event: Callable[[JobEvent], None] | None = None):
+        if workers < 1:
+            raise ValueError(f"workers: expected at least 1, got {workers}")
+        self.workers = int(workers)
+        self.on_event = on_event
+        self.starts: collections.Counter[str] = collections.Counter()
+        self.pool_replacements = 0
+        self._ctx = multiprocessing.get_context("spawn")
+        self._manager = self._ctx.Manager()
+        self._queue = self._manager.Queue()
+        self._executor = self._new_executor()
+        self._cond = threading.Condition()
+        self._ids = itertools.count(1)
+        self._running: dict[str, _Job] = {}
+        self._direct: dict[int, _Job] = {}
+        self._pending: dict[str, _Request] = {}
+        self._completions: collections.deque[_Job] = collections.deque()
+        self._jobs: dict[int, _Job] = {}
+        self._event_buffer: list[JobEvent] = []
+        self._closed = False
+        self._dispatcher = threading.Thread(target=self._dispatch_loop, name="cop-jobs-dispatch", daemon=True)
+        self._relay = threading.Thread(target=self._relay_loop, name="cop-jobs-relay", daemon=True)
+        self._dispatcher.start()
+        self._relay.start()
+
+    # ------------------------------------------------------------------ public
+    def submit(
+        self, kind: str, build: Callable[[], JobSpec | None], *, debounce_s: float = 0.0, label: str = ""
+    ) -> None:
+        """Request a job of ``kind``; replaces a waiting request of that kind (latest wins).
+
+        ``build()`` is called when the job starts and returns its :class:`JobSpec` (``None``: nothing
+        left to do). The job starts once no job of ``kind`` runs and ``debounce_s`` passed without
+        a newer request.
+        """
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("the job manager is shut down")
+            old = self._pending.get(kind)
+            self._pending[kind] = _Request(build, time.monotonic() + max(0.0, debounce_s), label)
+            self._cond.notify_all()
+        if old is not None:
+            self._emit(JobEvent(kind, "superseded", label=old.label))
+        self._emit(JobEvent(kind, "queued", label=label))
+
+    def run(self, spec: JobSpec, kind: str = "direct") -> None:
+        """Start a job now, outside the coalescing slots (e.g. a file export)."""
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("the job manager is shut down")
+            job = self._start_locked(kind, spec)
+            if job is not None:
+                self._direct[job.job_id] = job
+        self._flush_events()
+
+    def cancel(self, kinds: tuple[str, ...] | None = None) -> list[str]:
+        """Cancel running jobs and drop waiting requests (of ``kinds``, default all); returns the kinds hit."""
+        hit = []
+        with self._cond:
+            for kind in list(self._pending):
+                if kinds is None or kind in kinds:
+                    req = self._pending.pop(kind)
+                    hit.append(kind)
+                    self._emit_later(JobEvent(kind, "cancelled", label=req.label, message="request dropped"))
+            for kind, job in self._running.items():
+                if kinds is None or kind in kinds:
+                    hit.append(kind)
+                    try:
+                        job.cancel_event.set()
+                    except (OSError, EOFError, BrokenPipeError) as exc:  # pragma: no cover - manager gone
+                        log.warning("could not signal cancel to job %s: %s", job.job_id, exc)
+        self._flush_events()
+        return sorted(set(hit))
+
+    def is_busy(self, kind: str | None = None) -> bool:
+        """Whether a job (of ``kind``) runs or waits."""
+        with self._cond:
+            if kind is None:
+                return bool(self._running or self._pending or self._direct or self._completions)
+            return kind in self._running or kind in self._pending
+
+    def wait_idle(self, timeout: float = 60.0, kind: str | None = None) -> bool:
+        """Block until nothing (of ``kind``) runs or waits; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not self.is_busy(kind):
+                return True
+            time.sleep(0.02)
+        return not self.is_busy(kind)
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the pool's live workers."""
+        processes = getattr(self._executor, "_processes", None) or {}
+        return [p.pid for p in list(processes.values()) if p.is_alive()]
+
+    def shutdown(self, timeout: float = 5.0) -> None:
+        """Cancel everything, stop the threads, the pool and the Manager (idempotent)."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._pending.clear()
+            for job in [*self._running.values(), *self._direct.values()]:
+                try:
+                    job.cancel_event.set()
+                except Exception:  # noqa: BLE001 - best effort while shutting down
+                    pass
+            self._cond.notify_all()
+        executor = self._executor
+        processes = list((getattr(executor, "_processes", None) or {}).values())
+        executor.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + timeout
+        for p in processes:
+            p.join(max(0.0, deadline - time.monotonic()))
+            if p.is_alive():  # a job that ignores cancel: our own worker, end it
+                p.terminate()
+                p.join(1.0)
+        self._dispatcher.join(timeout)
+        try:
+            self._manager.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+        self._relay.join(timeout)
+
+    # ------------------------------------------------------------------ internals
+    def _new_executor(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx, initializer=_init_worker)
+
+    def _emit_later(self, event: JobEvent) -> None:
+        """Queue an event while holding the condition; :meth:`_flush_events` sends it after."""
+        self._event_buffer.append(event)
+
+    def _flush_events(self) -> None:
+        with self._cond:
+            events, self._event_buffer = self._event_buffer, []
+        for e in events:
+            self._emit(e)
+
+    def _emit(self, event: JobEvent) -> None:
+        if self.on_event is None:
+            return
+        try:
+            self.on_event(event)
+        except Exception:  # noqa: BLE001 - a display callback must not kill the manager
+            log.exception("job event callback failed")
+
+    def _start_locked(self, kind: str, spec: JobSpec) -> _Job | None:
+        """Submit a job to the pool (caller holds the condition). Replaces a broken pool once."""
+        job_id = next(self._ids)
+        job = _Job(job_id, kind, spec, self._manager.Event())
+        for attempt in range(2):
+            try:
+                job.executor = self._executor
+                job.future = self._executor.submit(
+                    _run_in_worker, spec.fn, job_id, self._queue, job.cancel_event, spec.args, spec.kwargs
+                )
+                break
+            except (BrokenProcessPool, RuntimeError) as exc:
+                if attempt:
+                    self._emit_later(JobEvent(kind, "failed", job_id, spec.label, f"could not start: {exc}"))
+                    return None
+                self._replace_pool_locked(self._executor, f"the worker pool was unusable ({exc})")
+        self._jobs[job_id] = job
+        self.starts[kind] += 1
+        job.future.add_done_callback(lambda _f, job=job: self._completed(job))
+        self._emit_later(JobEvent(kind, "started", job_id, spec.label))
+        return job
+
+    def _replace_pool_locked(self, broken: ProcessPoolExecutor, why: str) -> None:
+        if broken is not self._executor:
+            return  # already replaced
+        log.warning("replacing the worker pool: %s", why)
+        broken.shutdown(wait=False, cancel_futures=True)
+        self._executor = self._new_executor()
+        self.pool_replacements += 1
+        self._emit_later(JobEvent("pool", "pool-replaced", message=why))
+
+    def _completed(self, job: _Job) -> None:
+        with self._cond:
+            self._completions.append(job)
+            self._cond.notify_all()
+
+    def _dispatch_loop(self) -> None:
+        while True:
+            with self._cond:
+                while True:
+                    if self._closed:
+                        return
+                    now = time.monotonic()
+                    due = [k for k, r in self._pending.items() if k not in self._running and r.due <= now]
+                    if self._completions or due:
+                        break
+                    waits = [r.due - now for k, r in self._pending.items() if k not in self._running]
+                    self._cond.wait(timeout=min(waits) if waits else None)
+                completions = list(self._completions)
+                self._completions.clear()
+            for job in completions:
+                self._finish(job)
+            with self._cond:
+                now = time.monotonic()
+                starting = []
+                for kind in list(self._pending):
+                    req = self._pending[kind]
+                    if kind not in self._running and req.due <= now:
+                        del self._pending[kind]
+                        starting.append((kind, req))
+            for kind, req in starting:
+                try:
+                    spec = req.build()
+                except Exception as exc:  # noqa: BLE001 - a bad request is reported, not fatal
+                    log.exception("building a %s job failed", kind)
+                    self._emit(JobEvent(kind, "failed", label=req.label, message=f"{type(exc).__name__}: {exc}"))
+                    continue
+                if spec is None:
+                    self._emit(JobEvent(kind, "done", label=req.label, message="nothing to do"))
+                    continue
+                with self._cond:
+                    if self._closed:
+                        return
+                    job = self._start_locked(kind, spec)
+                    if job is not None:
+                        self._running[kind] = job
+                self._flush_events()
+
+    def _finish(self, job: _Job) -> None:
+        """Completion of one job: its callbacks, the pool's replacement after a crash."""
+        future = job.future
+        exc = future.exception() if not future.cancelled() else RuntimeError("not started (pool shut down)")
+        with self._cond:
+            if self._running.get(job.kind) is job:
+                del self._running[job.kind]
+            self._direct.pop(job.job_id, None)
+            self._jobs.pop(job.job_id, None)
+            if isinstance(exc, BrokenProcessPool):
+                self._replace_pool_locked(job.executor, "a worker process died")
+            self._cond.notify_all()
+        self._flush_events()
+        spec = job.spec
+        with job.lock:
+            job.finished = True
+            try:
+                if exc is None:
+                    result = future.result()
+                    status = result.get("status", "done") if isinstance(result, dict) else "done"
+                    if spec.on_done is not None:
+                        spec.on_done(result)
+                    what = "cancelled" if status == "cancelled" else "done"
+                    self._emit(JobEvent(job.kind, what, job.job_id, spec.label, str(status)))
+                else:
+                    if isinstance(exc, BrokenProcessPool):
+                        text = f"{job.kind} job: the worker process died ({exc or 'killed'}); the pool was restarted"
+                    else:
+                        text = f"{job.kind} job failed: {type(exc).__name__}: {exc}"
+                    log.error("%s", text)
+                    if spec.on_error is not None:
+                        spec.on_error(text)
+                    self._emit(JobEvent(job.kind, "failed", job.job_id, spec.label, text))
+            except Exception:  # noqa: BLE001
+                log.exception("completion callback of %s job %s failed", job.kind, job.job_id)
+
+    def _relay_loop(self) -> None:
+        import queue as queue_module
+
+        while True:
+            try:
+                job_id, message = self._queue.get(timeout=0.2)
+            except queue_module.Empty:
+                if self._closed:
+                    return
+                continue
+            except (EOFError, OSError, BrokenPipeError):  # the Manager is gone: shut down
+                return
+            with self._cond:
+                job = self._jobs.get(job_id)
+            if job is None or job.spec.on_message is None:
+                continue
+            with job.lock:
+                if job.finished:
+                    continue
+                try:
+                    job.spec.on_message(message)
+                except Exception:  # noqa: BLE001
+                    log.exception("message callback of %s job %s failed", job.kind, job_id)
