@@ -132,6 +132,7 @@ class FlightStructure:
             "flights": p.evaluation.flights,
             "functions": list(CompiledFlight._names),
             "cflags": os.environ.get("COP_STUDIO_CFLAGS", "default-2"),
+            "source": _numerics_source_hash(),
         }
         return hashlib.sha256(json.dumps(graph, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -144,6 +145,15 @@ class FlightStructure:
     def curve(self, z: np.ndarray, start: np.ndarray, target: np.ndarray) -> PiecewiseBezier:
         """The reference trajectory of an optimiser vector."""
         return PiecewiseBezier.from_waypoints(self.waypoints(z, start, target), self.preset.trajectory.duration_s)
+
+
+def _numerics_source_hash() -> str:
+    """Hash of the modules that shape the expression graph: a code change never reuses a stale library."""
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in ("model.py", "controller.py", "bezier.py", "observability.py", "flight.py"):
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _linear_operator(fn, n_in: int) -> np.ndarray:
@@ -216,7 +226,7 @@ def _step_functions(s: FlightStructure) -> tuple[ca.Function, ca.Function]:
     # forward-mode directional derivatives: [dPhi/dz, dPhi/dp] [S; I] without forming dPhi/dz
     S_next = ca.jtimes(z_next, ca.vertcat(z, p), ca.vertcat(Sm, ca.DM.eye(NP)))
     theta = ca.jtimes(u, z, Sm)
-    err = ca.norm_2(z[0:3] - refs[0][0:3])
+    err = ca.sqrt(ca.sumsqr(z[0:3] - refs[0][0:3]) + 1e-30)  # norm_2 has a NaN derivative at 0 (t = 0)
     sens = ca.Function(
         "sens_step",
         [z, S, cp, basis, p, p_c],
@@ -378,7 +388,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     fold = plain_step.mapaccum("plain_fold", N)
     Zp, Up, Ep = fold(z0, cp_steps, basis_all, ca.repmat(p_plant, 1, N), pc_rep)
     ref_T = _final_reference(s, cp_last)
-    e_T = ca.norm_2(Zp[0:3, N - 1] - ref_T[0:3])
+    e_T = ca.sqrt(ca.sumsqr(Zp[0:3, N - 1] - ref_T[0:3]) + 1e-30)
     err_row = ca.horzcat(Ep, e_T)
     mean_err = trapz(err_row) / preset.trajectory.duration_s
     max_err = ca.mmax(err_row)
