@@ -150,6 +150,14 @@ def cmd_export(args) -> int:
     from cop_app import export, pipeline
 
     preset, target = _preset_from_args(args)
+    # validate the output options before planning (a plan may take minutes)
+    if args.format not in export.FORMATS:
+        raise PresetError(
+            f"--format: {args.format!r} is not allowed; expected one of {', '.join(map(repr, export.FORMATS))}"
+        )
+    lo, hi = export.RATE_RANGE_HZ
+    if not lo <= args.rate <= hi:
+        raise PresetError(f"--rate: {args.rate:g} is outside the allowed range [{lo:g}, {hi:g}] Hz")
     store = _store(args)
     problem = pipeline.problem_for(preset, target)
     kind = args.kind

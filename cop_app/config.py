@@ -257,6 +257,8 @@ class Preset:
         for k in ("name", "description", "estimation", "evaluation"):
             d.pop(k)
         d["trajectory"]["target"] = [float(v) for v in self.trajectory.resolved_target()]
+        for k in ("target_seed", "target_low", "target_high"):  # only how a random target was drawn
+            d["trajectory"].pop(k)
         blob = json.dumps([MODEL_VERSION, d], sort_keys=True, default=float)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

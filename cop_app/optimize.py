@@ -144,7 +144,8 @@ class _Evaluator:
     def values(self, x):
         key = x.tobytes()
         if self._key_vals != key:
-            if self.cancel is not None and self.cancel():
+            # the first point (x0) is always evaluated, so even a cancelled run has a best point
+            if self.cancel is not None and self.evaluations and self.cancel():
                 raise Cancelled()
             F, g = self.flight.objectives(self.z_of(x), self.start, self.target)
             self._vals = (F, g)
@@ -175,6 +176,8 @@ class _Evaluator:
         end = float(np.linalg.norm(g[1:4])) if finite else math.inf
         tol = math.sqrt(self.tol2)
         violation = max(0.0, float(g[0]), end - tol) if finite else math.inf
+        # feasible: rotor KS <= 0 and the end within tolerance; both up to the solver's constraint
+        # tolerance (1e-6 on the KS value, 0.1 % of end_tolerance_m), documented in the README
         feasible = bool(finite and g[0] <= 1e-6 and end <= tol * (1 + 1e-3))
         for k, v in zip(self.rows, (U, *F, g[0], end), strict=False):
             self.rows[k].append(float(v))
@@ -313,7 +316,14 @@ def optimize(
             status = "max_evals"
         elif code == nlopt.MAXTIME_REACHED:
             status = "max_time"
-        message = {1: "success", 2: "stopval reached", 3: "ftol reached", 4: "xtol reached"}.get(code, str(code))
+        message = {
+            1: "success",
+            2: "stopval reached",
+            3: "ftol reached",
+            4: "xtol reached",
+            5: "evaluation limit reached",
+            6: "time limit reached",
+        }.get(code, f"NLopt code {code}")
     except Cancelled:
         status, message = "cancelled", "cancelled by the caller"
     except nlopt.RoundoffLimited:

@@ -225,13 +225,13 @@ def plan(
         store.put_problem(key, pd)
         for name in stages:
             payload = store.get_stage(key, name)
-            if payload is not None:
+            if payload is not None and payload["result"]["status"] != "cancelled":
                 done[name] = StageResult.from_payload(payload)
                 from_store.append(name)
 
     def finish(stage: StageResult) -> StageResult:
         done[stage.name] = stage
-        if store is not None:
+        if store is not None and stage.result.status != "cancelled":  # a cancelled stage is redone next time
             store.put_stage(key, stage.name, stage.to_payload())
         if progress is not None:
             progress(stage.name, -1, stage.result.U)  # -1: stage finished
@@ -285,7 +285,7 @@ def plan(
         if not cop.result.message.startswith("posterior filter"):
             cop = posterior_filter(result, cop)
             done["cop"] = cop
-            if store is not None:
+            if store is not None and cop.result.status != "cancelled":
                 store.put_stage(key, "cop", cop.to_payload())
         result.cop_accepted = cop.accepted
     return result

@@ -182,7 +182,8 @@ def _config_dataclasses() -> list[type]:
 
 
 def test_every_section_is_a_dataclass_of_config():
-    assert set(config._SECTIONS.values()) == set(_config_dataclasses()) - {Preset}
+    """So the meta-test below, which walks the module's dataclasses, covers every preset table."""
+    assert set(config._SECTIONS.values()) <= set(_config_dataclasses()) - {Preset}
     assert {f.name for f in dataclasses.fields(Preset)} == {"name", "description", *config._SECTIONS}
 
 

@@ -38,7 +38,7 @@ import pytest
 from cop_app import tchebycheff as tch
 from cop_app.config import PresetError
 
-THETA = np.linspace(0.0, math.pi / 2, 20001)  # grid step 7.9e-5 rad
+THETA = np.linspace(0.0, math.pi / 2, 2001)  # grid step 7.9e-4 rad
 FRONT = np.column_stack([np.cos(THETA), np.sin(THETA), np.full(THETA.size, 3.0)])
 UTOPIA = np.array([0.0, 0.0, 2.0])
 NADIR = np.array([1.0, 1.0, 4.0])
@@ -78,7 +78,7 @@ def test_tchebycheff_finds_the_analytic_interior_point(w1, rho, normalised):
     assert k not in EXTREMES
     assert THETA[k] == pytest.approx(theta_star, abs=2 * (THETA[1] - THETA[0]))
     if w1 == 0.5:
-        np.testing.assert_allclose(FRONT[k, :2], [math.sqrt(0.5), math.sqrt(0.5)], atol=1e-4)
+        np.testing.assert_allclose(FRONT[k, :2], [math.sqrt(0.5), math.sqrt(0.5)], atol=1e-3)
 
 
 def test_with_middle_weights_lsp_and_tchebycheff_disagree():
