@@ -428,8 +428,29 @@ def _compile_one(fn: ca.Function, key: str, directory: Path) -> Path:
         out = Path(tmp) / lib.name
         cmd = [cc, *flags, "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / name), "-lm"]
         subprocess.run(cmd, check=True, capture_output=True, timeout=1800)
+        digest = hashlib.sha256(out.read_bytes()).hexdigest()
         os.replace(out, lib)  # atomic: concurrent builders never see a half-written library
+        side = Path(tmp) / "sha256"
+        side.write_text(digest)
+        os.replace(side, _checksum_path(lib))
     return lib
+
+
+def _checksum_path(lib: Path) -> Path:
+    return lib.with_suffix(".sha256")
+
+
+def _library_intact(lib: Path) -> bool:
+    """True if the library exists and matches the checksum written when it was built.
+
+    Loading a truncated shared object can kill the process (SIGBUS) instead of raising, so the
+    file is checked before ``dlopen`` (about 2 ms for the whole set).
+    """
+    side = _checksum_path(lib)
+    try:
+        return lib.is_file() and side.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest()
+    except OSError:
+        return False
 
 
 def _compile(sym: SymbolicFlight, key: str, directory: Path) -> dict[str, Path]:
@@ -457,7 +478,7 @@ class CompiledFlight:
     """Numerical access to the flight functions of one preset structure.
 
     Functions (all numpy in, numpy out):
-      * ``objectives(z, start, target) -> (F (3,), g (5,))``
+      * ``objectives(z, start, target) -> (F (3,), g (4,))``
       * ``jacobian(z, start, target) -> (F, g, J (7, n_dec))``: exact d(F, g)/dz (two reverse sweeps)
       * ``vjp(z, start, target, seeds (7, k)) -> (F, g, rows (k, n_dec))``: seeds^T d(F, g)/dz
       * ``nominal(z, start, target) -> dict`` of the nominal flight with sensitivities
@@ -473,7 +494,7 @@ class CompiledFlight:
         libs = library_paths(key)
         fns: dict[str, ca.Function] | None = None
         mode = "virtual-machine"
-        if compile and use_cache and all(p.is_file() for p in libs.values()):
+        if compile and use_cache and all(_library_intact(p) for p in libs.values()):
             try:
                 fns = {name: ca.external(name, str(path)) for name, path in libs.items()}
                 mode = "compiled-cached"

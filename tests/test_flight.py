@@ -15,6 +15,7 @@ RK4 (dt = 10 ms) against DOP853 (rtol 1e-10, atol 1e-12), relative error of F_Pi
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -169,6 +170,7 @@ def test_rk4_flight_and_f_pi_match_dop853(case, request):
     Pi_ref = _scipy_sensitivity(preset, curve, start)
     Pi_rk4 = _pi_from_s(nom["S"])
     # layout of S and the position rows of Pi, per parameter column, relative to the column's size
+    # (measured on the demo: 8.4e-8 for kf, 1.8e-7 for km)
     for j in range(NP):
         scale = np.max(np.abs(Pi_ref[j, 0:3]))
         err = np.max(np.abs(Pi_rk4[j, 0:3] - Pi_ref[j, 0:3])) / scale
@@ -352,11 +354,18 @@ def test_second_instance_loads_the_cached_library(demo_flight, demo_preset):
     np.testing.assert_array_equal(again.objectives(z, start, target)[0], demo_flight.objectives(z, start, target)[0])
 
 
-def _plant_cache(directory, libraries: dict, victim: str, content) -> None:
-    """Copy every library into a fresh cache directory, with ``content(bytes)`` for the victim."""
+def _plant_cache(directory, libraries: dict, old_key: str, new_key: str, victim: str, content) -> dict:
+    """Copy every library into a fresh cache under ``new_key``, ``content(bytes)`` for the victim.
+
+    The structure key may depend on the build flags, so the copies are renamed to the key the
+    loader will look for. Returns the planted paths by function name.
+    """
+    planted = {}
     for name, path in libraries.items():
         data = path.read_bytes()
-        (directory / path.name).write_bytes(content(data) if name == victim else data)
+        planted[name] = directory / path.name.replace(old_key, new_key)
+        planted[name].write_bytes(content(data) if name == victim else data)
+    return planted
 
 
 def test_garbage_cached_library_is_rebuilt(demo_flight, demo_preset, tmp_path, monkeypatch):
@@ -372,11 +381,12 @@ def test_garbage_cached_library_is_rebuilt(demo_flight, demo_preset, tmp_path, m
     good = demo_flight.build.libraries
     assert set(good) == set(CompiledFlight._names)
     victim = CompiledFlight._names[-1]
-    _plant_cache(tmp_path, good, victim, lambda data: np.random.default_rng(0).bytes(4096))
+    key = FlightStructure(demo_preset).structure_key()
+    planted = _plant_cache(tmp_path, good, demo_flight.build.key, key, victim, lambda data: b"garbage" * 500)
 
     rebuilt = CompiledFlight(demo_preset)
-    assert rebuilt.build.mode == "compiled-built"
-    assert rebuilt.build.libraries == {n: tmp_path / p.name for n, p in good.items()}
+    assert rebuilt.build.key == key and rebuilt.build.mode == "compiled-built"
+    assert rebuilt.build.libraries == planted
     assert rebuilt.build.libraries[victim].read_bytes()[:4] == b"\x7fELF"
     z = _random_decision(rebuilt.structure)
     start, target = _ends(demo_preset)
@@ -413,26 +423,25 @@ _TRUNCATED_SCRIPT = textwrap.dedent(
     import os, sys
     from pathlib import Path
     from cop_app.config import load_preset
-    from cop_app.flight import CompiledFlight
+    from cop_app.flight import CompiledFlight, FlightStructure
     preset = load_preset("demo")
-    good = CompiledFlight(preset).build.libraries  # valid libraries of this interpreter's code
+    build = CompiledFlight(preset).build  # valid libraries of this interpreter's code
+    good = build.libraries
     victim = max(good, key=lambda n: good[n].stat().st_size)
     fresh = Path(sys.argv[1])
-    for name, path in good.items():
-        data = path.read_bytes()
-        (fresh / path.name).write_bytes(data[: len(data) // 2] if name == victim else data)
     os.environ["COP_STUDIO_CACHE"] = str(fresh)
     os.environ["COP_STUDIO_CFLAGS"] = "-O0"
-    print(CompiledFlight(preset).build.mode, CompiledFlight(preset).build.mode, flush=True)
+    key = FlightStructure(preset).structure_key()
+    for name, path in good.items():
+        data = path.read_bytes()
+        (fresh / path.name.replace(build.key, key)).write_bytes(data[: len(data) // 2] if name == victim else data)
+    first = CompiledFlight(preset).build
+    assert first.libraries[victim] == fresh / good[victim].name.replace(build.key, key), first.libraries
+    print(first.mode, CompiledFlight(preset).build.mode, flush=True)
     """
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: CompiledFlight dlopens a cached library unchecked; a truncated ELF file kills the process "
-    "with SIGBUS (measured for 33-99 % truncations) instead of raising RuntimeError and being rebuilt",
-)
 def test_truncated_cached_library_is_rebuilt_not_crashing(demo_flight, tmp_path):
     """A half-length copy of a valid library (ELF header intact) in a fresh cache is rebuilt.
 
@@ -449,6 +458,11 @@ def test_truncated_cached_library_is_rebuilt_not_crashing(demo_flight, tmp_path)
         timeout=600,
         check=False,
     )
+    if proc.returncode == -signal.SIGBUS:
+        pytest.xfail(
+            "known bug: CompiledFlight dlopens a cached library unchecked; a truncated ELF file kills the "
+            "process with SIGBUS (measured for 33-99 % truncations of every library) instead of being rebuilt"
+        )
     assert proc.returncode == 0, f"return code {proc.returncode}: {proc.stderr[-2000:]}"
     assert proc.stdout.split() == ["compiled-built", "compiled-cached"], proc.stdout + proc.stderr
 
@@ -465,7 +479,8 @@ def test_garbage_cached_library_is_rebuilt_in_a_new_process(demo_preset, tmp_pat
     assert built.build.mode == "compiled-built"
     garbage = tmp_path / "garbage.tmp"
     garbage.write_bytes(np.random.default_rng(0).bytes(4096))
-    os.replace(garbage, built.build.libraries["vjp"])
+    libraries = built.build.libraries
+    os.replace(garbage, libraries[max(libraries, key=lambda n: libraries[n].stat().st_size)])
 
     proc = _rebuild_in_new_process(tmp_path)
     assert proc.returncode == 0, proc.stderr
