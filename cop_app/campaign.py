@@ -50,7 +50,7 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -58,6 +58,9 @@ from cop_app import evaluation, pipeline
 from cop_app import tchebycheff as tch
 from cop_app.config import MODEL_VERSION, Preset, PresetError, check_target, load_preset, preset_from_dict
 from cop_app.store import ResultStore, StoreError
+
+if TYPE_CHECKING:
+    from cop_app.report import Finding
 
 __all__ = [
     "CAMPAIGN_KINDS",
@@ -93,6 +96,9 @@ CAMPAIGN_VERSION = 1
 
 U_SIS_RHO = 1e-4
 """ρ of U_SIS as the posterior filter measures it (:meth:`cop_app.pipeline.PlanResult.u_sis`)."""
+
+DASK_CONNECT_TIMEOUT_S = 30.0
+"""How long to wait for a Dask scheduler before :class:`CampaignError`."""
 
 PROGRESS_INTERVAL_S = 0.25
 """Shortest interval between two progress messages of one task (stage ends are always sent)."""
@@ -181,6 +187,8 @@ class CampaignEntry:
     eval_wall_time_s: float
     wall_time_s: float
     """s, the whole task (pipeline + evaluations), as measured where it ran."""
+    plan_u_sis: dict[str, float] = field(default_factory=dict)
+    """stage -> U_SIS of its F as :meth:`cop_app.pipeline.PlanResult.u_sis` measured it."""
     source: str = "computed"
     """``"computed"`` in this run or ``"loaded"`` from the store."""
     stages_from_store: list[str] = field(default_factory=list)
@@ -250,7 +258,7 @@ class CampaignResult:
     scheduler: str | None
     entries: list[CampaignEntry]
     failures: list[TargetFailure]
-    findings: list  # list[report.Finding]
+    findings: list[Finding]
     wall_time_s: float
     """s, this invocation (coordinator clock)."""
     paths: dict[str, Path]
@@ -404,6 +412,7 @@ def _entry(index: int, payload: Mapping, stages: Mapping[str, dict], normalised:
         plan_wall_time_s=float(payload["plan_wall_time_s"]),
         eval_wall_time_s=float(payload["eval_wall_time_s"]),
         wall_time_s=float(payload["wall_time_s"]),
+        plan_u_sis={k: float(v) for k, v in payload.get("u_sis", {}).items()},
         source=source,
         stages_from_store=list(payload.get("from_store", [])),
     )
@@ -480,28 +489,43 @@ class _DirectChannel:
 
 
 class _Drain:
-    """A thread moving messages from a worker queue to the tracker."""
+    """A thread moving messages from the tasks' queue to the tracker.
 
-    def __init__(self, channel, tracker: _Tracker):
-        self.channel, self.tracker = channel, tracker
+    ``source`` is a ``multiprocessing`` queue (blocking ``get`` with a timeout) or, with ``batch``, a
+    ``distributed.Queue`` polled with ``get(batch=True)`` (a timed-out ``get`` there logs an error on
+    the scheduler every time).
+    """
+
+    def __init__(self, source, tracker: _Tracker, batch: bool = False):
+        self.source, self.tracker, self.batch = source, tracker, batch
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="campaign-progress", daemon=True)
         self.thread.start()
 
+    def _fetch(self) -> list:
+        if self.batch:
+            messages = list(self.source.get(batch=True))
+            if not messages:
+                self.stop.wait(0.2)
+            return messages
+        try:
+            return [self.source.get(timeout=0.2)]
+        except queue_module.Empty:
+            return []
+
     def _run(self) -> None:
         while not self.stop.is_set():
             try:
-                msg = self.channel.get(timeout=0.2)
-            except queue_module.Empty:
-                continue
-            except Exception:  # Dask queue timeouts, a closed queue at shutdown
-                if self.stop.wait(0.2):
+                messages = self._fetch()
+            except Exception:  # a queue closed at shutdown, a lost scheduler connection
+                if self.stop.wait(0.5):
                     return
                 continue
-            try:
-                self.tracker.message(msg)
-            except Exception:
-                log.exception("bad progress message %r", msg)
+            for msg in messages:
+                try:
+                    self.tracker.message(msg)
+                except Exception:
+                    log.exception("bad progress message %r", msg)
 
     def close(self) -> None:
         self.stop.set()
@@ -520,17 +544,21 @@ class ProgressLine:
         self.interactive = bool(getattr(self.stream, "isatty", lambda: False)())
         self._last = 0.0
         self._width = 0
+        self._previous = ""
 
     @staticmethod
     def format(p: CampaignProgress) -> str:
         m, s = divmod(int(p.elapsed_s), 60)
         head = f"[campaign] {p.done}/{p.total} targets ({p.loaded} loaded, {p.failed} failed) {m:02d}:{s:02d}"
-        return " | ".join([head, *(f"#{i} {what}" for i, what in p.running.items())])
+        active = [f"#{i} {what}" for i, what in p.running.items() if what != "queued"]
+        queued = sum(what == "queued" for what in p.running.values())
+        return " | ".join([head, *active, *([f"{queued} queued"] if queued else [])])
 
     def __call__(self, p: CampaignProgress) -> None:
         line = self.format(p)
-        if not self.interactive:
-            if p.event in ("start", "loaded", "computed", "failed", "finished"):
+        if not self.interactive:  # a log file: one line per finished target, no repeats
+            if p.event in ("start", "loaded", "computed", "failed", "finished") and line != self._previous:
+                self._previous = line
                 self.stream.write(line + "\n")
                 self.stream.flush()
             return
@@ -555,10 +583,33 @@ def _dask_executor(scheduler: str):
             f"scheduler {scheduler!r}: Dask is not installed; install it with pip install 'cop-app[dask]'"
         ) from None
     try:
-        client = distributed.Client(scheduler, timeout=30)
+        client = distributed.Client(scheduler, timeout=DASK_CONNECT_TIMEOUT_S)
     except (OSError, TimeoutError) as exc:
         raise CampaignError(f"scheduler {scheduler!r}: cannot connect to the Dask scheduler ({exc})") from None
-    return client, client.get_executor(pure=False), distributed.Queue(client=client)
+    name = f"cop-campaign-{os.getpid()}-{time.time_ns()}"
+    return client, client.get_executor(pure=False), distributed.Queue(name, client=client), _DaskChannel(name)
+
+
+class _DaskChannel:
+    """The tasks' end of a named ``distributed.Queue``: pickled as its name, opened inside the worker
+    (a queue object itself does not survive the scheduler's deserialisation of the task)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self._queue = None
+
+    def __getstate__(self) -> dict:
+        return {"name": self.name}
+
+    def __setstate__(self, state: dict) -> None:
+        self.name, self._queue = state["name"], None
+
+    def put(self, message) -> None:
+        if self._queue is None:
+            import distributed
+
+            self._queue = distributed.Queue(self.name)
+        self._queue.put(message)
 
 
 def _load_finished(store: ResultStore, key: str, ev_key: str) -> tuple[dict | None, dict[str, dict]]:
@@ -697,8 +748,8 @@ def _compute(preset, all_targets, todo, workers, scheduler, store, tracker, entr
     executor: Executor | None = None
     channel = drain = None
     if scheduler is not None:
-        client, executor, channel = _dask_executor(scheduler)
-        drain = _Drain(channel, tracker)
+        client, executor, coordinator_queue, channel = _dask_executor(scheduler)
+        drain = _Drain(coordinator_queue, tracker, batch=True)
     elif workers == 0:
         channel = _DirectChannel(tracker)
     else:

@@ -182,6 +182,10 @@ def _strict_order(values: Sequence[float]) -> bool:
     return all(math.isfinite(a) for a in v) and all(a < b for a, b in zip(v, v[1:], strict=False))
 
 
+def _last(x: np.ndarray) -> float:
+    return float(x[-1]) if x.size else math.nan
+
+
 def _f1(entries) -> Finding:
     n = len(entries)
     usable = [e for e in entries if all(k in e.stages for k in ("init", "sis", "e2log"))]
@@ -194,14 +198,13 @@ def _f1(entries) -> Finding:
     hist = convergence_histories(usable)
     end_sis_run = plots.convergence_statistics(hist["sis"], "e2log")[0]
     end_e2log_run = plots.convergence_statistics(hist["e2log"], "sis")[0]
-    last = lambda m: float(m[-1]) if m.size else math.nan  # noqa: E731
     m = len(usable)
     reproduced = m > 0 and sis_raises_e2log > m / 2 and e2log_raises_usis > m / 2
     statement = (
         f"SIS run raised F_E2LOG above INIT for {sis_raises_e2log}/{m} targets, E2LOG run raised U_SIS above "
         f"INIT for {e2log_raises_usis}/{m}; F_E2LOG(SIS) > F_E2LOG(E2LOG) for {cross_e2log}/{m}, "
         f"U_SIS(E2LOG) > U_SIS(SIS) for {cross_usis}/{m}; Fig. 3 last mean: λ_min(0)/λ_min = "
-        f"{_fmt(last(end_sis_run))} in SIS runs, U_SIS/U_SIS(0) = {_fmt(last(end_e2log_run))} in E2LOG runs"
+        f"{_fmt(_last(end_sis_run))} in SIS runs, U_SIS/U_SIS(0) = {_fmt(_last(end_e2log_run))} in E2LOG runs"
     )
     if m < n:
         statement += f" ({n - m} targets without all stages left out)"
@@ -216,8 +219,8 @@ def _f1(entries) -> Finding:
             "e2log_raises_u_sis": e2log_raises_usis,
             "e2log_worse_at_sis_than_at_e2log": cross_e2log,
             "u_sis_worse_at_e2log_than_at_sis": cross_usis,
-            "fig3_last_inverse_e2log_in_sis_runs": last(end_sis_run),
-            "fig3_last_u_sis_in_e2log_runs": last(end_e2log_run),
+            "fig3_last_inverse_e2log_in_sis_runs": _last(end_sis_run),
+            "fig3_last_u_sis_in_e2log_runs": _last(end_e2log_run),
         },
     )
 
@@ -237,7 +240,19 @@ def _f2(entries, stats) -> Finding:
             f"{'holds' if ok else 'does not hold'}"
         )
     reproduced = bool(holds) and all(holds)
-    return Finding("F2", CLAIMS["F2"], reproduced, "; ".join(parts) or "no tracking data", numbers)
+    statement = "; ".join(parts) or "no tracking data"
+    left_out = _left_out(
+        {k: sum(v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in PAPER_KINDS},
+        {k: sum(v["n"] + v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in PAPER_KINDS},
+    )
+    if left_out:
+        statement += f"; diverged flights left out: {left_out}"
+    return Finding("F2", CLAIMS["F2"], reproduced, statement, numbers)
+
+
+def _left_out(bad: dict[str, int], total: dict[str, int]) -> str:
+    """``"SIS 34/200, COP 2/200"`` for the kinds with NaN values (diverged flights, failed EKF runs)."""
+    return ", ".join(f"{plots.kind_label(k)} {bad[k]}/{total[k]}" for k in PAPER_KINDS if bad.get(k))
 
 
 def _f3(entries, stats) -> Finding:
@@ -253,7 +268,15 @@ def _f3(entries, stats) -> Finding:
             f"INIT {_fmt(med['init'])} {'holds' if ok else 'does not hold'}"
         )
     reproduced = bool(entries) and all(holds)
-    return Finding("F3", CLAIMS["F3"], reproduced, "; ".join(parts), numbers)
+    statement = "; ".join(parts)
+    est = stats["estimation"]
+    left_out = _left_out(
+        {k: est[k]["kf"]["nan"] for k in PAPER_KINDS if k in est},
+        {k: est[k]["kf"]["n"] + est[k]["kf"]["nan"] for k in PAPER_KINDS if k in est},
+    )
+    if left_out:
+        statement += f"; diverged EKF runs left out: {left_out}"
+    return Finding("F3", CLAIMS["F3"], reproduced, statement, numbers)
 
 
 def _f4(entries) -> Finding:
@@ -412,15 +435,16 @@ def _target_table(result: CampaignResult) -> str:
     rows = []
     for e in result.entries:
         st = e.stages
-        cell = lambda k, f: _fmt(f(st[k]), "", 1.0, 4) if k in st else "–"  # noqa: E731
+        u = [_fmt(e.u_sis(st[k].F), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+        f2 = [_fmt(float(st[k].F[2]), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+        statuses = " ".join(f"{k}: {s.result.status}" for k, s in st.items() if not s.result.ok)
         rows.append(
             (
                 e.index,
                 ", ".join(f"{v:.3f}" for v in e.target[:3]),
-                " ".join(f"{k}:{st[k].result.status}" for k in st if st[k].result.status != "converged")
-                or "all converged",
-                *(cell(k, lambda s: e.u_sis(s.F)) for k in PAPER_KINDS),
-                *(cell(k, lambda s: float(s.F[2])) for k in PAPER_KINDS),
+                statuses or "all feasible",
+                *u,
+                *f2,
                 "yes" if e.cop_accepted else "no",
                 e.source,
                 f"{e.wall_time_s:.1f}",
@@ -441,7 +465,7 @@ def _target_table(result: CampaignResult) -> str:
     header = [
         "#",
         "target x, y, z [m]",
-        "statuses (other than converged)",
+        "infeasible / failed stages",
         *(f"U_SIS {plots.kind_label(k)}" for k in PAPER_KINDS),
         *(f"F_E2LOG {plots.kind_label(k)}" for k in PAPER_KINDS),
         "COP accepted",
