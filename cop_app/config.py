@@ -196,6 +196,9 @@ class PlanningOptions:
     max_evals: int = _f(200, 1, 100000, "", "objective evaluations per optimisation")
     max_time_s: float = _f(60.0, 0.1, 86400.0, "s", "wall-time limit per optimisation")
     precondition_max_evals: int = _f(60, 1, 100000, "", "evaluations of the rotor-limit preconditioning")
+    point_max_evals: int = _f(
+        40, 1, 100000, "", "evaluations of a new (w, rho) Pareto point (warm-started from the nearest point)"
+    )
     xtol_rel: float = _f(1e-6, 0.0, 1.0, "", "relative step tolerance")
     ftol_rel: float = _f(1e-7, 0.0, 1.0, "", "relative cost tolerance")
     rotor_margin: float = _f(0.02, 0.0, 0.5, "", "rotor-limit constraint margin (fraction of the range)")

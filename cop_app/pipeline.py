@@ -349,8 +349,15 @@ def pareto_point(
     progress: Progress | None = None,
     cancel: Callable[[], bool] | None = None,
     normalised: bool | None = None,
+    max_evals: int | None = None,
 ) -> StageResult:
-    """A new (w, ρ) Pareto point from the cached utopia and nadir, warm-started nearby."""
+    """A new (w, ρ) Pareto point from the cached utopia and nadir, warm-started nearby.
+
+    Its budget is ``planning.point_max_evals`` (default 40) unless ``max_evals`` is given: a point
+    starts from the computed point with the nearest weights, so it needs fewer evaluations than a
+    stage that starts from a_INIT (``cop-app bench`` prints the utility reached against the full
+    stage budget).
+    """
     w = tch.validate_weights(weights)
     rho = tch.validate_rho(result.preset.planning.rho if rho is None else rho)
     if result.utopia is None or len(result.utopia) != 3:
@@ -373,7 +380,9 @@ def pareto_point(
         rho=rho,
         normalised=norm,
     )
-    stage = run_stage(problem.to_dict(), "point", goal, z0, _limits(problem, None), progress, cancel)
+    limits = _limits(problem, None)
+    limits["max_evals"] = problem.planning.point_max_evals if max_evals is None else max_evals
+    stage = run_stage(problem.to_dict(), "point", goal, z0, limits, progress, cancel)
     init = result.stages["init"]
     stage.accepted = bool(stage.result.ok and result.u_sis(stage.F) < result.u_sis(init.F) and stage.F[2] < init.F[2])
     if store is not None:
