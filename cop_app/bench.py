@@ -150,11 +150,15 @@ def run_benchmarks(
         )
         t0 = time.perf_counter()
         point = pipeline.pareto_point(res, (0.5, 0.25, 0.25), 1e-3)
+        t_point = time.perf_counter() - t0
+        full = pipeline.pareto_point(res, (0.5, 0.25, 0.25), 1e-3, max_evals=problem.planning.max_evals)
         rep.add(
             "new (w, rho) Pareto point from cached utopia/nadir",
-            time.perf_counter() - t0,
+            t_point,
             3.0,
-            note=f"status {point.result.status}",
+            note=f"{point.result.evaluations} evaluations, U = {point.result.U:.5g} "
+            f"(U = {full.result.U:.5g} with the full {problem.planning.max_evals}-evaluation budget, "
+            f"{full.result.wall_time_s:.1f} s)",
         )
         # COBYLA on the same COP problem and limits, from the same start
         from cop_app.optimize import Goal, optimize
