@@ -155,7 +155,8 @@ def test_campaign_targets_are_seeded_uniform_in_the_target_box(preset) -> None:
 
 
 def test_campaign_targets_outside_the_box_name_the_keys() -> None:
-    demo = load_preset("demo")  # default target box U(2,5) reaches beyond the demo's box (x, y <= 3)
+    # the paper's target box U(2,5) reaches beyond the demo's admissible box (x, y <= 3)
+    demo = load_preset("demo").with_changes(trajectory={"target_low": [2.0, 2.0, -0.5], "target_high": [5.0, 5.0, 1.0]})
     with pytest.raises(PresetError, match="trajectory.target_low"):
         campaign.campaign_targets(demo, 20, seed=0)
     with pytest.raises(PresetError, match="positive integer"):
