@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -40,7 +41,10 @@ from cop_app.store import ResultStore, StoreError
 
 log = logging.getLogger(__name__)
 
-AUTO_DEBOUNCE_S = 0.4
+WARM_UP_DELAY_S = 4.0
+"""Workers are started this long after the server (a page load needs the CPUs first)."""
+WARM_UP_STAGGER_S = 0.5
+AUTO_DEBOUNCE_S = 0.6
 """A weight or ρ change computes a point once the slider rested this long (coalesces a drag)."""
 
 PARTS = ("problem", "status", "progress", "points", "selection", "scene", "plots", "weights", "error")
@@ -74,9 +78,29 @@ class Studio:
         self.jobs = JobManager(workers, on_event=self._on_job_event)
         self.state: AppState = self._read_problem(load_preset(preset), None, previous=None)
         self._after_load()
-        if warm_up:
-            for _ in range(workers):
-                self.jobs.run(JobSpec(worker_fns.warmup, (self.state.problem.to_dict(),), label="warm-up"), "warm-up")
+        self._warm_timer: threading.Timer | None = None
+        if warm_up:  # later, so that spawning the workers does not compete with the first page load
+            self._warm_timer = threading.Timer(WARM_UP_DELAY_S, self._warm_up, args=(workers,))
+            self._warm_timer.daemon = True
+            self._warm_timer.start()
+
+    def _warm_up(self, workers: int) -> None:
+        """Start the pool's processes and load the compiled flight in each (no job waits for it).
+
+        Submitted WARM_UP_STAGGER_S apart: each later one finds the earlier worker still busy
+        importing, so the pool spawns one process per warm-up.
+        """
+        with self.state.lock:
+            problem = self.state.problem.to_dict()
+        for i in range(workers):
+            if i:
+                time.sleep(WARM_UP_STAGGER_S)
+            try:
+                self.jobs.run(
+                    JobSpec(worker_fns.warmup, (problem,), label="warm-up", on_error=lambda _t: None), "warm-up"
+                )
+            except RuntimeError:  # already shut down
+                return
 
     # ------------------------------------------------------------------ listeners
     def subscribe(self, listener: Listener) -> None:
@@ -84,7 +108,7 @@ class Studio:
         with self._listeners_lock:
             self._listeners.append(listener)
 
-    def _changed(self, *parts: str) -> None:
+    def notify(self, *parts: str) -> None:
         with self.state.lock:
             self.state.touch()
         with self._listeners_lock:
@@ -182,11 +206,11 @@ class Studio:
         except PresetError as exc:
             with self.state.lock:
                 self.state.target_error = str(exc)
-            self._changed("problem", "error")
+            self.notify("problem", "error")
             return str(exc)
         with self.state.lock:
             self.state = new
-        self._changed(*PARTS)
+        self.notify(*PARTS)
         self._after_load()
         return ""
 
@@ -202,7 +226,8 @@ class Studio:
             if name not in self.state.names() or name == self.state.selected:
                 return
             self.state.selected = name
-        self._changed("selection", "scene", "plots", "points")
+            self.state.selected_by_user = True
+        self.notify("selection", "scene", "plots", "points")
         self.request_evaluations()
 
     def set_shown(self, name: str, shown: bool) -> None:
@@ -210,7 +235,7 @@ class Studio:
             if (name in self.state.shown) == bool(shown):
                 return
             (self.state.shown.add if shown else self.state.shown.discard)(name)
-        self._changed("scene", "plots", "selection")
+        self.notify("scene", "plots", "selection")
         if shown:
             self.request_evaluations()
 
@@ -219,17 +244,25 @@ class Studio:
         with self.state.lock:
             self.state.weights = simplex_rescale(self.state.weights, index, value)
             weights, auto = self.state.weights, self.state.auto_compute and self.state.plan is not None
-        self._changed("weights")
+        self.notify("weights")
         if auto:
             self.request_point(debounce_s=AUTO_DEBOUNCE_S)
         return weights
+
+    def set_weights(self, weights) -> tuple[float, float, float]:
+        """Set all three weights at once (validated on the simplex); no auto-compute."""
+        w = tuple(float(v) for v in tchebycheff.validate_weights(weights))
+        with self.state.lock:
+            self.state.weights = w
+        self.notify("weights")
+        return w
 
     def set_log10_rho(self, value: float) -> float:
         lo, hi = RHO_LOG10_RANGE
         with self.state.lock:
             self.state.log10_rho = float(min(max(value, lo), hi))
             rho, auto = self.state.rho, self.state.auto_compute and self.state.plan is not None
-        self._changed("weights")
+        self.notify("weights")
         if auto:
             self.request_point(debounce_s=AUTO_DEBOUNCE_S)
         return rho
@@ -237,7 +270,7 @@ class Studio:
     def set_auto_compute(self, on: bool) -> None:
         with self.state.lock:
             self.state.auto_compute = bool(on)
-        self._changed("weights")
+        self.notify("weights")
 
     # ------------------------------------------------------------------ jobs
     def _is_current(self, key: str) -> bool:
@@ -247,13 +280,16 @@ class Studio:
     def _fail(self, text: str) -> None:
         with self.state.lock:
             self.state.error = text
-        self._changed("status", "error")
+        self.notify("status", "error")
 
     def request_plan(self) -> None:
         """The full pipeline for the current problem (stages in the store are not recomputed)."""
         with self.state.lock:
             problem, key = self.state.problem, self.state.problem_key
             self.state.error = ""
+            if self.state.plan is None:
+                self.state.message = "Planning: each stage is stored as soon as it finishes."
+        self.notify("status")
         written: set[tuple[str, str]] = set()
 
         def put_stage(name: str, payload: dict) -> None:
@@ -261,7 +297,9 @@ class Studio:
             if self._is_current(key):
                 with self.state.lock:
                     self.state.stages[name] = StageResult.from_payload(payload)
-                self._changed("points", "progress", "scene", "plots")
+                    if not self.state.selected_by_user and (self.state.selected is None or name == "cop"):
+                        self.state.selected = name  # follow the plan: INIT first, COP when it is there
+                self.notify("points", "progress", "scene", "plots", "selection")
 
         def put_trajectory(name: str, payload: dict) -> None:
             if ("traj", name) in written:
@@ -271,14 +309,14 @@ class Studio:
             if self._is_current(key):
                 with self.state.lock:
                     self.state.trajectories[name] = payload
-                self._changed("scene", "selection")
+                self.notify("scene", "selection")
 
         def on_message(msg: tuple) -> None:
             if msg[0] == "progress" and self._is_current(key):
                 _, stage, evaluation, cost = msg
                 with self.state.lock:
                     self.state.progress[stage] = StageProgress(max(evaluation, 0), cost, evaluation == -1)
-                self._changed("progress")
+                self.notify("progress")
             elif msg[0] == "stage":
                 written.add(("stage", msg[1]))
                 put_stage(msg[1], msg[2])
@@ -295,7 +333,7 @@ class Studio:
                 if self._is_current(key):
                     with self.state.lock:
                         self.state.message = "Plan cancelled: finished stages are kept in the store."
-                    self._changed("status", "progress")
+                    self.notify("status", "progress")
                 return
             stages = {n: StageResult.from_payload(p) for n, p in result["all_stages"].items()}
             plan = PlanResult(
@@ -313,13 +351,13 @@ class Studio:
                 with self.state.lock:
                     self.state.plan = plan
                     self.state.stages.update(stages)
-                    if self.state.selected is None:
+                    if self.state.selected is None or not self.state.selected_by_user:
                         self.state.selected = "cop"
                     verdict = "accepted" if plan.cop_accepted else "rejected"
                     self.state.message = (
                         f"Plan done in {plan.wall_time_s:.1f} s; COP {verdict} by the posterior filter."
                     )
-                self._changed(*PARTS)
+                self.notify(*PARTS)
                 self.request_trajectories()
                 self.request_evaluations()
 
@@ -360,7 +398,7 @@ class Studio:
             if msg[0] == "progress" and self._is_current(key):
                 with self.state.lock:
                     self.state.progress["point"] = StageProgress(max(msg[2], 0), msg[3], msg[2] == -1)
-                self._changed("progress")
+                self.notify("progress")
 
         def on_done(result: dict) -> None:
             if result["status"] in ("cancelled", "error"):
@@ -371,7 +409,7 @@ class Studio:
                         else:
                             self.state.message = "Point cancelled."
                         self.state.progress.pop("point", None)
-                    self._changed("status", "progress", "error")
+                    self.notify("status", "progress", "error")
                 return
             point_id = self.store.add_point(key, result["stage"])
             name = point_name(point_id)
@@ -382,11 +420,11 @@ class Studio:
             with self.state.lock:
                 self.state.points[name] = stage
                 self.state.trajectories[name] = result["trajectory"]
-                self.state.selected = name
+                self.state.selected, self.state.selected_by_user = name, True
                 self.state.progress.pop("point", None)
                 filt = "accepted" if stage.accepted else "rejected"
                 self.state.message = f"{kind_label(name)}: {stage.result.status}, {filt} by the posterior filter."
-            self._changed("points", "selection", "scene", "plots", "status", "progress")
+            self.notify("points", "selection", "scene", "plots", "status", "progress")
             self.request_evaluations()
 
         def build() -> JobSpec:
@@ -442,13 +480,13 @@ class Studio:
                 with self.state.lock:
                     getattr(self.state, attr)[name] = payload
                     self.state.progress.pop(kind, None)
-                self._changed(*parts)
+                self.notify(*parts)
 
         def on_message(msg: tuple) -> None:
             if msg[0] == "started" and self._is_current(key):
                 with self.state.lock:
                     self.state.jobs[kind] = JobStatus("running", kind_label(msg[1]))
-                self._changed("status")
+                self.notify("status")
             elif msg[0] in ("trajectory", "evaluation"):
                 put(msg[1], msg[2])
 
@@ -501,7 +539,7 @@ class Studio:
         hit = self.jobs.cancel(None if kinds is None else tuple(kinds))
         with self.state.lock:
             self.state.message = "Cancelling: " + ", ".join(hit) if hit else "Nothing to cancel."
-        self._changed("status")
+        self.notify("status")
         return hit
 
     # ------------------------------------------------------------------ job events
@@ -515,11 +553,16 @@ class Studio:
                 self.state.jobs[event.kind] = JobStatus(event.what, event.label or event.message)
                 if event.what == "failed":
                     self.state.error = event.message
-                if event.kind == "plan" and event.what == "started":
+                ended = event.what in ("done", "failed", "cancelled")
+                if event.kind == "plan" and (ended or event.what == "started"):  # no stale "running" rows
                     self.state.progress = {k: v for k, v in self.state.progress.items() if k not in STAGES}
-        self._changed("status", "error" if event.what == "failed" else "status")
+                elif ended:
+                    self.state.progress.pop(event.kind, None)
+        self.notify("status", "progress", "error" if event.what == "failed" else "status")
 
     def close(self) -> None:
         """Stop the workers and close the store."""
+        if self._warm_timer is not None:
+            self._warm_timer.cancel()
         self.jobs.shutdown()
         self.store.close()

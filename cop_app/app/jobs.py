@@ -349,18 +349,28 @@ class JobManager:
                 self._flush_events()
 
     def _finish(self, job: _Job) -> None:
-        """Completion of one job: its callbacks, the pool's replacement after a crash."""
+        """Completion of one job: the pool's replacement after a crash, its callbacks, then its slot.
+
+        The job keeps its kind's slot until its callbacks have run, so :meth:`is_busy` stays true
+        until the results are in the state (and a waiting request starts only after that).
+        """
         future = job.future
         exc = future.exception() if not future.cancelled() else RuntimeError("not started (pool shut down)")
-        with self._cond:
-            if self._running.get(job.kind) is job:
-                del self._running[job.kind]
-            self._direct.pop(job.job_id, None)
-            self._jobs.pop(job.job_id, None)
-            if isinstance(exc, BrokenProcessPool):
+        if isinstance(exc, BrokenProcessPool):
+            with self._cond:
                 self._replace_pool_locked(job.executor, "a worker process died")
-            self._cond.notify_all()
-        self._flush_events()
+            self._flush_events()
+        try:
+            self._run_callbacks(job, future, exc)
+        finally:
+            with self._cond:
+                if self._running.get(job.kind) is job:
+                    del self._running[job.kind]
+                self._direct.pop(job.job_id, None)
+                self._jobs.pop(job.job_id, None)
+                self._cond.notify_all()
+
+    def _run_callbacks(self, job: _Job, future: Future, exc: BaseException | None) -> None:
         spec = job.spec
         with job.lock:
             job.finished = True
@@ -374,7 +384,8 @@ class JobManager:
                     self._emit(JobEvent(job.kind, what, job.job_id, spec.label, str(status)))
                 else:
                     if isinstance(exc, BrokenProcessPool):
-                        text = f"{job.kind} job: the worker process died ({exc or 'killed'}); the pool was restarted"
+                        log.warning("%s job %s: %s", job.kind, job.job_id, exc)
+                        text = f"{job.kind} job: the worker process died; the pool was restarted, try again"
                     else:
                         text = f"{job.kind} job failed: {type(exc).__name__}: {exc}"
                     log.error("%s", text)

@@ -106,6 +106,8 @@ class AppState:
     """``evaluation.summary`` payload per trajectory name."""
 
     selected: str | None = None
+    selected_by_user: bool = False
+    """Whether the user chose the selection (a running plan then leaves it alone)."""
     shown: set[str] = field(default_factory=lambda: set(DEFAULT_SHOWN))
     weights: tuple[float, float, float] = COP_WEIGHTS
     log10_rho: float = -4.0

@@ -18,7 +18,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cop_app import evaluation, pipeline
+from cop_app import pipeline
 from cop_app.config import Preset, preset_from_dict
 from cop_app.optimize import Cancelled
 
@@ -86,6 +86,7 @@ def trajectory_payload(problem: Preset, z) -> dict:
         ``p_c (1 + mc_delta)``, ``mc_delta`` (K, 2), drawn at level ``mc_level`` (the preset's
         largest evaluation level).
     """
+    from cop_app import evaluation
     from cop_app.flight import get_flight
 
     z = np.asarray(z, dtype=float)
@@ -225,6 +226,8 @@ def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
 
     Emits ``("evaluation", name, payload)`` as each one finishes; checks ``cancel`` in between.
     """
+    from cop_app import evaluation  # workers only: the server never imports the EKF and scipy.stats
+
     problem = preset_from_dict(problem_dict)
     target = problem.trajectory.resolved_target()
     out = {}

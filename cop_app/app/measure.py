@@ -1,0 +1,307 @@
+"""Measure the dashboard's latency targets with a real headless browser: ``python -m cop_app.app.measure``.
+
+Targets (COP Studio issue): server start to interactive page ≤ 5 s with a cached preset; a cached
+point drawn ≤ 0.5 s after its selection; a new point on the demo preset ≤ 3 s after the request,
+with the UI responsive meanwhile.
+
+1. *Warm-up* (untimed): the preset is planned and two points are computed into the store, so the
+   compiled library and the results are cached.
+2. *Start*: ``serve()`` in a fresh interpreter (imports included) while the browser retries the
+   URL; ready when "Connecting..." is gone and the stored points are listed.
+3. *Cached point*: select a stored point in the *Trajectory* dropdown; drawn when the status line
+   names it (the scene is redrawn before the status line, in one ordered websocket stream), and
+   when its box plots are in the browser.
+4. *New point*: Compute point, until its row is in the points table; meanwhile the time slider is
+   scrubbed again and again, and the round trip (browser → server → the clock text) is timed.
+
+Uses Debian's ``/usr/bin/chromium`` through Playwright (never ``playwright install``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+READY_JS = "() => !document.body.innerText.includes('Connecting...')"
+NEW_POINT_WEIGHTS = ((0.1, 0.8, 0.1), (0.7, 0.1, 0.2), (0.15, 0.15, 0.7), (0.4, 0.4, 0.2), (0.25, 0.5, 0.25))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(predicate, timeout: float, what: str, poll: float = 0.005) -> float:
+    """Seconds until ``predicate()`` is true (polled), or raise."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout:
+        if predicate():
+            return time.perf_counter() - t0
+        time.sleep(poll)
+    raise TimeoutError(f"{what}: not within {timeout} s")
+
+
+def _text(page) -> str:
+    return page.evaluate("() => document.body.innerText")
+
+
+def warm_up(preset: str, store: str, workers: int) -> dict:
+    """Plan the preset and compute two points into the store (untimed preparation)."""
+    from cop_app.app.controller import Studio
+
+    t0 = time.perf_counter()
+    studio = Studio(preset, workers=workers, store=store)
+    try:
+        if studio.state.plan is None:
+            studio.request_plan()
+            studio.jobs.wait_idle(3600)
+        for w in ((0.6, 0.2, 0.2), (0.2, 0.2, 0.6)):
+            if len(studio.state.points) < 2:
+                studio.request_point(w, 1e-4)
+                studio.jobs.wait_idle(600)
+        studio.jobs.wait_idle(600)
+        return {"seconds": time.perf_counter() - t0, "points": list(studio.state.points), "error": studio.state.error}
+    finally:
+        studio.close()
+
+
+PAGE_TIMELINE_JS = """
+(() => {
+  const poll = () => {
+    const text = document.body ? document.body.innerText : '';
+    if (window.__connected === undefined && text.length > 50 && !text.includes('Connecting...'))
+      window.__connected = performance.now();
+    if (text.includes('Loaded from the store') && document.querySelector('canvas')) window.__ready = performance.now();
+    else requestAnimationFrame(poll);
+  };
+  requestAnimationFrame(poll);
+})();
+"""
+"""Per frame from navigation start: when the websocket is up (the GUI replaces "Connecting...") and when
+the page is interactive (the stored plan and points are listed and the 3-D canvas exists)."""
+
+
+def measure_start(context, preset: str, store: str, workers: int) -> dict:
+    """``serve()`` in a new interpreter until the page is interactive and lists the stored points."""
+    port = _free_port()
+    code = f"from cop_app.app.server import serve; serve({preset!r}, port={port}, workers={workers}, store={store!r})"
+    page = context.new_page()
+    page.add_init_script(PAGE_TIMELINE_JS)
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while True:
+            try:
+                page.goto(f"http://127.0.0.1:{port}", timeout=2000)
+                break
+            except Exception:  # noqa: BLE001 - not listening yet
+                if proc.poll() is not None:
+                    raise RuntimeError("the server exited") from None
+                if time.perf_counter() - t0 > 60:
+                    raise
+                time.sleep(0.05)
+        t_http = time.perf_counter() - t0
+        page.wait_for_function("() => window.__ready !== undefined", timeout=60_000)
+        t_ready = time.perf_counter() - t0
+        in_page = page.evaluate("() => [window.__connected, window.__ready]")
+        return {
+            "http": t_http,
+            "interactive": t_ready,
+            "page_connected": in_page[0] / 1000.0,
+            "page_ready": in_page[1] / 1000.0,
+        }
+    finally:
+        page.close()
+        proc.terminate()  # SIGTERM: our own child
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+WATCH_JS = """() => {
+  window.__seen = {};
+  window.__first = {};
+  window.__armed = new Set();
+  for (const type of ['pointerdown', 'keydown', 'input']) {
+    document.addEventListener(type, () => {
+      for (const key of window.__armed) window.__first[key] = performance.now();
+      window.__armed.clear();
+    }, true);
+  }
+  window.__watch = (key, predicate) => {
+    window.__armed.add(key);
+    const poll = () => { if (predicate()) window.__seen[key] = performance.now(); else requestAnimationFrame(poll); };
+    requestAnimationFrame(poll);
+  };
+}"""
+"""In-page timing: per watch, the first user input after it was set up (pointer, key or input event)
+and the first frame at which its condition holds (``performance.now()``, ms)."""
+
+TEXT_JS = "(text) => document.body.innerText.includes(text)"
+CELL_JS = "(text) => [...document.querySelectorAll('td')].some(e => e.textContent === text)"
+LEGEND_JS = (
+    "(text) => [...document.querySelectorAll('.js-plotly-plot')].some(e => e.offsetParent && "
+    "[...e.querySelectorAll('.legendtext')].some(t => t.textContent === text))"
+)
+
+
+class Watch:
+    """A condition watched in the page from now on, every frame."""
+
+    _count = 0
+
+    def __init__(self, page, predicate_js: str, arg: str):
+        Watch._count += 1
+        self.page, self.key = page, f"w{Watch._count}"
+        page.evaluate(f"([key, arg]) => window.__watch(key, () => ({predicate_js})(arg))", [self.key, arg])
+
+    def seconds(self, timeout_s: float = 60.0) -> float:
+        """Seconds from the first input after the watch began until its condition first held."""
+        self.page.wait_for_function(
+            "(key) => window.__seen[key] !== undefined && window.__first[key] !== undefined",
+            arg=self.key,
+            timeout=timeout_s * 1000,
+        )
+        return self.page.evaluate("(key) => window.__seen[key] - window.__first[key]", self.key) / 1000.0
+
+
+def measure_in_process(context, preset: str, store: str, workers: int, repeats: int) -> dict:
+    from cop_app.app.server import build_app
+
+    app = build_app(preset, port=0, workers=workers, store=store)
+    out: dict = {}
+    try:
+        studio = app.studio
+        studio.set_auto_compute(False)
+        page = context.new_page()
+        page.goto(app.url)
+        page.wait_for_function(READY_JS, timeout=60_000)
+        page.evaluate(WATCH_JS)
+        time.sleep(4.0)  # the deferred warm-up of the workers
+        studio.jobs.wait_idle(120)
+        page.get_by_role("tab", name="Tracking", exact=True).click()
+
+        # 3. select cached points, alternately: click (pointerdown) -> status line names it / box plot shows it
+        drawn, plotted = [], []
+        names = [n for n in studio.state.names() if n.startswith("point-")][-2:] or ["sis", "cop"]
+        for i in range(2 * repeats):
+            name = names[i % len(names)]
+            label = name.replace("point-", "Point ") if name.startswith("point-") else name.upper()
+            if studio.state.selected == name:
+                continue
+            page.get_by_role("combobox", name="Trajectory").click()
+            option = page.get_by_role("option", name=label, exact=True)
+            option.wait_for()
+            seen, plot = Watch(page, TEXT_JS, f"Selected: {label} "), Watch(page, LEGEND_JS, label)
+            option.click()
+            drawn.append(seen.seconds())
+            plotted.append(plot.seconds())
+            time.sleep(0.3)
+        out["select_drawn_s"], out["select_plots_s"] = drawn, plotted
+
+        # 4. new points: Compute point (pointerdown) -> its row in the table; meanwhile rho round trips
+        page.get_by_role("tab", name="Pareto", exact=True).click()
+        rho_id = page.locator("label", has_text="log₁₀ ρ").first.get_attribute("for")
+        rho_box = page.locator(f"[id='{rho_id}']").locator("xpath=..").locator("input.mantine-NumberInput-input")
+        new_point, latencies = [], []
+        for i in range(repeats):
+            studio.jobs.wait_idle(120)
+            with studio.state.lock:
+                next_id = 1 + max([p.point_id for p in studio.state.points.values()] or [0])
+            studio.set_weights(NEW_POINT_WEIGHTS[i % len(NEW_POINT_WEIGHTS)])  # far from the stored ones
+            time.sleep(0.3)
+            row = Watch(page, CELL_JS, f"Point {next_id}")
+            page.get_by_role("button", name="Compute point", exact=True).click()
+            k = 0
+            while not any(p.point_id == next_id for p in list(studio.state.points.values())):
+                k += 1
+                log_rho = -4.0 + 0.05 * (k % 40)
+                with studio.state.lock:
+                    current = studio.state.log10_rho
+                if abs(current - log_rho) < 1e-9:
+                    continue
+                seen = Watch(page, TEXT_JS, f"ρ = {10**log_rho:.2e}")
+                rho_box.fill(f"{log_rho:.2f}")
+                rho_box.press("Enter")
+                latencies.append(seen.seconds(timeout_s=20))
+            new_point.append(row.seconds())
+        out["new_point_s"], out["ui_roundtrip_during_job_s"] = new_point, latencies
+        page.close()
+    finally:
+        app.stop()
+    return out
+
+
+def _row(name: str, values, target: float | None) -> str:
+    values = list(values) if isinstance(values, list | tuple) else [values]
+    if not values:
+        return f"{name:<48} (no sample)"
+    med, worst = statistics.median(values), max(values)
+    verdict = "" if target is None else ("  ok" if worst <= target else "  OVER")
+    goal = "" if target is None else f"  target ≤ {target:g} s"
+    return f"{name:<48} median {med:6.3f} s  max {worst:6.3f} s  (n={len(values)}){goal}{verdict}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="demo")
+    parser.add_argument("--store", help="result store (default: a temporary file)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    if not Path(CHROMIUM).exists():
+        print(f"error: {CHROMIUM} is missing (apt install chromium)", file=sys.stderr)
+        return 2
+    from playwright.sync_api import sync_playwright
+
+    with contextlib.ExitStack() as stack:
+        if args.store is None:
+            args.store = os.path.join(stack.enter_context(tempfile.TemporaryDirectory()), "store.sqlite")
+        prep = warm_up(args.preset, args.store, args.workers)
+        print(f"warm-up (untimed): {prep['seconds']:.1f} s, cached points {prep['points']} {prep['error']}")
+        pw = stack.enter_context(sync_playwright())
+        context = pw.chromium.launch_persistent_context(
+            stack.enter_context(tempfile.TemporaryDirectory()),
+            executable_path=CHROMIUM,
+            args=CHROMIUM_ARGS,
+            headless=True,
+            viewport={"width": 1600, "height": 1000},
+        )
+        stack.callback(context.close)
+        starts = [measure_start(context, args.preset, args.store, args.workers) for _ in range(args.repeats)]
+        rest = measure_in_process(context, args.preset, args.store, args.workers, args.repeats)
+    print(f"\nCOP Studio latency, preset {args.preset!r}, {args.workers} workers, {os.cpu_count()} CPUs")
+    print(_row("start: HTTP answers (interpreter, imports, build)", [s["http"] for s in starts], None))
+    print(_row("start: page load -> websocket up", [s["page_connected"] for s in starts], None))
+    print(_row("start: page load -> interactive", [s["page_ready"] for s in starts], None))
+    print(_row("start: process start -> interactive page", [s["interactive"] for s in starts], 5.0))
+    print(_row("cached point: drawn (click -> status line)", rest["select_drawn_s"], 0.5))
+    print(_row("cached point: box plots in the browser", rest["select_plots_s"], None))
+    print(_row("new point: click -> row in the points table", rest["new_point_s"], 3.0))
+    print(_row("UI round trip (ρ slider) while it computes", rest["ui_roundtrip_during_job_s"], None))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

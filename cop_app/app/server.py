@@ -1,0 +1,225 @@
+"""COP Studio's web dashboard: ``serve()`` (blocking, ``cop-app serve``) and ``build_app()`` (tests).
+
+Layout (all elements on ``server.gui``/``server.scene``, shared by every browser tab):
+
+* control panel (left): *Status* (status line, progress, the selected trajectory) and four tabs,
+  **Plan** (preset, target, Plan/Cancel, stage progress, payoff table), **Pareto** (weights on
+  the simplex, ρ, Compute point, the computed points), **View** (animation, overlays, which
+  trajectories are drawn and compared), **Export** (sampled or polynomial CSV);
+* plots window (right): Pareto scatter, tracking and estimation box plots, convergence;
+* the 3-D scene: every trajectory, the quadrotor flying the selected one, its sensitivity tube,
+  λ_min colouring and perturbed flights.
+
+One drawing thread redraws the parts of the page that the :class:`~cop_app.app.controller.Studio`
+reports as changed (coalesced, so a burst of progress messages costs one redraw).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import viser
+
+from cop_app.app import panels
+from cop_app.app.controller import Studio
+from cop_app.app.scene import SceneView
+
+log = logging.getLogger(__name__)
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+REDRAW_INTERVAL_S = 0.02
+"""The drawing thread gathers changes for this long before redrawing (at most 50 redraws/s)."""
+
+
+@dataclass
+class App:
+    """A running dashboard (see :func:`build_app`)."""
+
+    server: viser.ViserServer = field(repr=False)
+    studio: Studio = field(repr=False)
+    scene: SceneView = field(repr=False)
+    panels: dict[str, panels.Panel] = field(repr=False)
+    port: int
+    host: str
+    _drawers: list[Drawer] = field(repr=False)
+
+    @property
+    def url(self) -> str:
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
+        return f"http://{host}:{self.port}"
+
+    def stop(self) -> None:
+        """Stop drawing, the animation, the workers and the web server."""
+        for drawer in self._drawers:
+            drawer.stop()
+        self.scene.stop()
+        self.studio.close()
+        self.server.stop()
+
+
+class Drawer:
+    """The one thread that redraws panels: parts reported changed are gathered, then drawn once."""
+
+    def __init__(
+        self,
+        name: str,
+        panel_list: list[panels.Panel],
+        server: viser.ViserServer,
+        studio: Studio,
+        notify_errors: bool = False,
+    ):
+        self._panels = panel_list
+        self._notify_errors = notify_errors
+        self._server = server
+        self._studio = studio
+        self._dirty: set[str] = set()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._notified_error = ""
+        self.redraws = 0
+        self._thread = threading.Thread(target=self._run, name=f"cop-drawer-{name}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def invalidate(self, parts: set[str]) -> None:
+        with self._cond:
+            self._dirty |= parts
+            self._cond.notify()
+
+    def draw_all(self) -> None:
+        for panel in self._panels:
+            self._draw(panel)
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(2.0)
+
+    def _draw(self, panel: panels.Panel) -> None:
+        try:
+            panel.draw()
+        except Exception:  # noqa: BLE001 - one broken panel must not stop the others
+            log.exception("drawing the %s panel failed", panel.name)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._dirty and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+            time.sleep(REDRAW_INTERVAL_S)  # gather the burst
+            with self._cond:
+                dirty, self._dirty = self._dirty, set()
+            for panel in self._panels:
+                if panel.parts & dirty:
+                    self._draw(panel)
+            self.redraws += 1
+            if self._notify_errors and ("error" in dirty or "status" in dirty):
+                self._notify_error()
+
+    def _notify_error(self) -> None:
+        """A new error (a crashed worker, a failed job) pops up in every open tab."""
+        with self._studio.state.lock:
+            error = self._studio.state.error
+        if not error or error == self._notified_error:
+            if not error:
+                self._notified_error = ""
+            return
+        self._notified_error = error
+        for client in self._server.get_clients().values():
+            try:
+                client.add_notification("COP Studio: error", error, color="red", auto_close_seconds=20.0)
+            except Exception:  # noqa: BLE001 - the client may just have left
+                pass
+
+
+def build_app(
+    preset: str = "demo", host: str = "127.0.0.1", port: int = 8080, workers: int = 2, store: str | None = None
+) -> App:
+    """Start the dashboard without blocking; returns the :class:`App` (``.server``, ``.port``, ``.stop()``)."""
+    if host not in LOOPBACK:
+        log.warning(
+            "binding to %s: the dashboard has no authentication; anyone who can reach this address "
+            "can run jobs on this machine",
+            host,
+        )
+    studio = Studio(preset, workers=workers, store=store)
+    server = viser.ViserServer(host=host, port=port, label="COP Studio", verbose=False)
+    server.gui.configure_theme(
+        show_share_button=False, control_width="large", brand_color=(31, 119, 180), titlebar_content=None
+    )
+    server.gui.main_panel.dock_left()
+    server.gui.main_panel.set_width(430)
+    scene = SceneView(server)
+    state = studio.state
+    # The scene is drawn first in every redraw: a control updated in the same redraw then proves
+    # (websocket messages keep their order) that the scene update reached the browser before it.
+    panel_list: list[panels.Panel] = [
+        panels.populate_scene(scene, studio),
+        panels.populate_status_panel(server, state, studio),
+    ]
+    tabs = server.gui.add_tab_group()
+    with tabs.add_tab("Plan"):
+        panel_list.append(panels.populate_problem_panel(server, state, studio))
+        panel_list.append(panels.populate_pipeline_panel(server, state, studio))
+    with tabs.add_tab("Pareto"):
+        panel_list.append(panels.populate_weights_panel(server, state, studio))
+        panel_list.append(panels.populate_points_panel(server, state, studio))
+    with tabs.add_tab("View"):
+        panel_list.append(panels.populate_animation_panel(server, state, studio, scene))
+        panel_list.append(panels.populate_layers_panel(server, state, studio, scene))
+        panel_list.append(panels.populate_trajectories_panel(server, state, studio))
+    with tabs.add_tab("Export"):
+        panel_list.append(panels.populate_export_panel(server, state, studio))
+    # Two drawing threads: rebuilding plotly figures (~0.1-1 s) never delays the controls or the scene.
+    fast = Drawer("controls", panel_list, server, studio, notify_errors=True)
+    studio.subscribe(fast.invalidate)  # changes from now on are drawn (the thread starts below)
+    fast.draw_all()  # before the plots panel: a new browser gets the controls ahead of plotly.js (3.5 MB)
+    plots_panel = panels.populate_plots_panel(server, state, studio)
+    slow = Drawer("plots", [plots_panel], server, studio)
+    studio.subscribe(slow.invalidate)
+    slow.invalidate(set(plots_panel.parts))
+    for drawer in (fast, slow):
+        drawer.start()
+    scene.start()
+    app = App(
+        server=server,
+        studio=studio,
+        scene=scene,
+        panels={p.name: p for p in [*panel_list, plots_panel]},
+        port=server.get_port(),
+        host=host,
+        _drawers=[fast, slow],
+    )
+    log.info("COP Studio at %s (preset %s, %d workers, store %s)", app.url, preset, workers, studio.store.path)
+    return app
+
+
+def serve(
+    preset: str = "demo", host: str = "127.0.0.1", port: int = 8080, workers: int = 2, store: str | None = None
+) -> None:
+    """Run the dashboard until interrupted (Ctrl-C)."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+    app = build_app(preset, host=host, port=port, workers=workers, store=store)
+    print(f"COP Studio: open {app.url}  (Ctrl-C to stop)", flush=True)  # noqa: T201 - the user needs the URL
+
+    def _terminate(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _terminate)  # stop the workers on SIGTERM too
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        app.stop()

@@ -1,0 +1,189 @@
+"""Dashboard jobs without a browser: coalescing, cancel, crash recovery, persistence (cop_app.app).
+
+One demo-preset plan is computed for the module (about 8 s once the compiled library is cached);
+every test then drives :class:`cop_app.app.controller.Studio`, the object behind the GUI callbacks,
+and checks what the job manager started and what reached the state and the store.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from cop_app.app.controller import Studio
+from cop_app.app.state import simplex_rescale
+from cop_app.pipeline import SINGLE_STAGES, STAGES
+
+
+def wait_for(predicate, timeout: float = 60.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("app-jobs") / "store.sqlite")
+
+
+@pytest.fixture(scope="module")
+def studio(store_path):
+    s = Studio("demo", workers=2, store=store_path)
+    s.request_plan()
+    assert s.jobs.wait_idle(600), "the demo plan did not finish"
+    assert s.state.plan is not None, s.state.error
+    yield s
+    s.close()
+
+
+def new_points(studio: Studio, before: set[str]) -> list[str]:
+    with studio.state.lock:
+        return [n for n in studio.state.points if n not in before]
+
+
+# ------------------------------------------------------------------------------------------ pure
+def test_simplex_rescale_keeps_ratios_and_sum():
+    w = simplex_rescale((0.2, 0.2, 0.6), 0, 0.5)
+    np.testing.assert_allclose(w, (0.5, 0.125, 0.375))
+    assert sum(w) == pytest.approx(1.0, abs=1e-15)
+    np.testing.assert_allclose(simplex_rescale((1.0, 0.0, 0.0), 0, 0.4), (0.4, 0.3, 0.3))  # others were 0
+    np.testing.assert_allclose(simplex_rescale((0.3, 0.3, 0.4), 2, 1.7), (0.0, 0.0, 1.0))  # clipped
+    assert min(simplex_rescale((0.5, 0.5, 0.0), 1, 0.9)) >= 0.0
+
+
+# ------------------------------------------------------------------------------------- the plan
+def test_plan_reaches_state_store_and_trajectories(studio):
+    s = studio.state
+    assert set(s.stages) == set(STAGES)
+    assert set(s.trajectories) >= set(STAGES)  # every stage has its nominal flight for the 3-D view
+    traj = s.trajectories["cop"]
+    n = s.problem.steps + 1
+    assert traj["r"].shape == (n, 3) and traj["q_wxyz"].shape == (n, 4) and traj["pi_norm"].shape == (n,)
+    np.testing.assert_allclose(traj["r"][0], s.problem.trajectory.start[:3], atol=1e-12)
+    assert np.linalg.norm(traj["r"][-1] - s.target[:3]) < 0.05
+    for name in STAGES:
+        assert studio.store.get_stage(s.problem_key, name) is not None
+        assert studio.store.get_blob(s.problem_key, f"traj-{name}") is not None
+    # the comparison set was evaluated in the pool and stored
+    for name in s.compared():
+        assert studio.store.get_blob(s.problem_key, f"eval-{name}") is not None
+
+
+# ----------------------------------------------------------------------------------- coalescing
+def test_burst_of_point_requests_starts_at_most_two(studio):
+    starts0 = studio.jobs.starts["point"]
+    before = set(studio.state.points)
+    assert studio.request_point((0.2, 0.6, 0.2), 1e-2)
+    wait_for(lambda: studio.jobs.starts["point"] == starts0 + 1, 10, "the first point to start")
+    burst = [(0.2 + 0.01 * i, 0.4, 0.4 - 0.01 * i) for i in range(20)]
+    for w in burst:  # while the first one runs: each replaces the waiting one
+        assert studio.request_point(w, 1e-3)
+    assert studio.jobs.starts["point"] == starts0 + 1, "the first point finished before the burst was queued"
+    assert studio.jobs.wait_idle(120)
+    assert studio.jobs.starts["point"] - starts0 == 2  # the running one and the last waiting one
+    added = new_points(studio, before)
+    assert len(added) == 2
+    last = studio.state.points[added[-1]]
+    np.testing.assert_allclose(last.weights, burst[-1], atol=1e-12)
+    assert last.rho == pytest.approx(1e-3)
+
+
+def test_slider_drag_is_debounced_into_one_computation(studio):
+    studio.set_auto_compute(True)
+    starts0 = studio.jobs.starts["point"]
+    before = set(studio.state.points)
+    for v in np.linspace(0.2, 0.6, 41):  # a drag fires one update per step
+        studio.set_weight(0, float(v))
+    assert studio.jobs.wait_idle(120)
+    assert studio.jobs.starts["point"] - starts0 == 1
+    (added,) = new_points(studio, before)
+    w = studio.state.points[added].weights
+    assert w[0] == pytest.approx(0.6) and sum(w) == pytest.approx(1.0)
+    assert studio.state.selected == added  # a new point is selected, hence drawn and evaluated
+    assert added in studio.state.evaluations
+    studio.set_auto_compute(False)
+
+
+def test_point_request_without_plan_is_refused_with_a_message(studio):
+    studio.set_target([1.0, 0.5, 0.3, 0.0])  # a new problem: nothing computed for it
+    try:
+        assert studio.state.plan is None
+        assert not studio.request_point((0.3, 0.3, 0.4))
+        assert "Plan first" in studio.state.error
+        assert studio.set_target([9.0, 0.5, 0.3, 0.0]).startswith("target: x = 9")  # names field and range
+        assert "[-1, 3]" in studio.state.target_error
+    finally:
+        studio.load_problem("demo")
+
+
+# ---------------------------------------------------------------------------------------- cancel
+def test_cancel_stops_a_running_plan(studio):
+    studio.set_target([1.0, 0.5, 0.3, 0.0])
+    key = studio.state.problem_key
+    try:
+        studio.request_plan()
+        wait_for(
+            lambda: any(
+                studio.state.progress.get(n) is not None and studio.state.progress[n].evaluations >= 3
+                for n in SINGLE_STAGES
+            ),
+            120,
+            "the plan to reach a single-objective stage",
+        )
+        t0 = time.monotonic()
+        assert "plan" in studio.cancel()
+        assert studio.jobs.wait_idle(30, "plan")
+        assert time.monotonic() - t0 < 5.0
+        assert studio.state.jobs["plan"].state == "cancelled"
+        assert studio.state.plan is None
+        stored = [studio.store.get_stage(key, n) for n in STAGES]
+        assert all(p is None or p["result"]["status"] != "cancelled" for p in stored)  # cancelled is not cached
+        assert any(p is None for p in stored)
+    finally:
+        studio.load_problem("demo")
+        assert studio.jobs.wait_idle(60)
+
+
+# --------------------------------------------------------------------------------- crash recovery
+def test_killed_worker_is_reported_and_the_next_request_succeeds(studio):
+    replacements = studio.jobs.pool_replacements
+    assert studio.request_point((0.3, 0.3, 0.4), 1e-4)
+    wait_for(lambda: studio.state.progress.get("point") is not None, 30, "the point to report progress")
+    pids = studio.jobs.worker_pids()
+    assert pids
+    os.kill(pids[0], signal.SIGKILL)
+    wait_for(lambda: "died" in studio.state.error, 30, "the crash to be reported")
+    assert studio.state.jobs["point"].state == "failed"
+    assert studio.jobs.pool_replacements == replacements + 1
+    assert all(p not in studio.jobs.worker_pids() for p in pids)
+    before = set(studio.state.points)
+    assert studio.request_point((0.3, 0.3, 0.4), 1e-4)
+    assert studio.jobs.wait_idle(120)
+    (added,) = new_points(studio, before)
+    assert studio.state.points[added].result.ok
+    assert studio.state.error == ""
+
+
+# ----------------------------------------------------------------------------------- persistence
+def test_results_persist_for_a_new_studio(studio, store_path):
+    with studio.state.lock:
+        names, evaluated = studio.state.names(), set(studio.state.evaluations)
+        points = {n: p.weights for n, p in studio.state.points.items()}
+    again = Studio("demo", workers=1, store=store_path, warm_up=False)
+    try:
+        s = again.state
+        assert s.plan is not None  # rebuilt from the store without optimising
+        assert s.names() == names
+        assert {n: p.weights for n, p in s.points.items()} == points
+        assert set(s.trajectories) >= set(names)
+        assert set(s.evaluations) >= evaluated
+        assert again.jobs.starts["plan"] == 0 and again.jobs.starts["trajectory"] == 0
+    finally:
+        again.close()
