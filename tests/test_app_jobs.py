@@ -187,3 +187,29 @@ def test_results_persist_for_a_new_studio(studio, store_path):
         assert again.jobs.starts["plan"] == 0 and again.jobs.starts["trajectory"] == 0
     finally:
         again.close()
+
+
+def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studio):
+    """The 3-D Pareto scatter: a sphere per point at (F - F^O)/(F^N - F^O); a click selects it."""
+    import viser
+
+    from cop_app.app.scene import PARETO_SIZE, SceneView
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        view = SceneView(server)
+        with studio.state.lock:
+            plan, problem = studio.state.plan, studio.state.problem
+            points = {n: st.F for n, st in studio.state.stages.items() if n != "init"}
+        view.draw_pareto(problem, points, plan.utopia, plan.nadir, None, studio.select)
+        assert set(points) <= set(view.pareto)
+        t = problem.trajectory
+        origin = np.array([t.box_position_high[0] + 1.0, t.box_position_low[1], 0.0])
+        pi_pos = (np.asarray(view.pareto["pi"].position) - origin) / PARETO_SIZE
+        assert pi_pos[0] == pytest.approx(0.0, abs=1e-6)  # the Pi-optimal point defines F_Pi's utopia
+        e2_pos = (np.asarray(view.pareto["e2log"].position) - origin) / PARETO_SIZE
+        assert e2_pos[2] == pytest.approx(0.0, abs=1e-6)
+        view.pareto_callbacks["sis"]()
+        wait_for(lambda: studio.state.selected == "sis", 10, "selection by a click on the SIS sphere")
+    finally:
+        server.stop()

@@ -772,10 +772,14 @@ def populate_scene(scene: SceneView, studio: Studio) -> Panel:
             key, problem = s.problem_key, s.problem
             trajectories = dict(s.trajectories)
             shown, sel = set(s.shown), s.selected
+            plan = s.plan
+            points = {n: st.F for n, st in {**s.stages, **s.points}.items() if n != "init" and st.result.ok}
         if drawn["problem"] != key:
             scene.draw_problem(problem)
             drawn["problem"] = key
         scene.draw_curves(trajectories, shown, sel)
         scene.draw_selected(sel if sel in trajectories else None, trajectories.get(sel))
+        scene.draw_pareto(problem, points, None if plan is None else plan.utopia, None if plan is None else plan.nadir,
+                          sel, studio.select)
 
     return Panel("scene", frozenset({"scene", "selection", "problem", "points"}), draw, {})

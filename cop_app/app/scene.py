@@ -109,6 +109,10 @@ def tube_segments(r: np.ndarray, radius: np.ndarray, rings: int = TUBE_RINGS, si
     return np.concatenate([ring_segs, long_segs]).astype(np.float32)
 
 
+PARETO_SIZE = 1.5
+"""Edge of the Pareto inset cube, m (scene units)."""
+
+
 class SceneView:
     """The shared 3-D scene of every client, and the animation of the selected trajectory."""
 
@@ -131,6 +135,11 @@ class SceneView:
         self.speed = 1.0
         self.on_tick = None
         """Called with the animation time [s] at every frame while playing (the time slider)."""
+        self.pareto: dict[str, object] = {}
+        """Handles of the Pareto inset: a sphere per point (by name) plus the frame and labels."""
+        self.pareto_callbacks: dict[str, object] = {}
+        """The click callback of each Pareto sphere (what a click on it runs; for tests)."""
+        self._pareto_key: tuple | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         server.scene.set_up_direction("+z")
@@ -196,6 +205,54 @@ class SceneView:
         span = max(float(np.linalg.norm(target[:3] - start[:3])), 1.0)
         self.server.initial_camera.look_at = tuple(mid)
         self.server.initial_camera.position = tuple(mid + np.array([-0.9, -1.6, 1.1]) * span * 1.3)
+
+    # ------------------------------------------------------------------ Pareto inset
+    def draw_pareto(self, problem, points: dict[str, np.ndarray], utopia, nadir, selected: str | None, on_select) -> None:
+        """A clickable 3-D Pareto scatter beside the admissible box: a sphere per computed point.
+
+        Axes are the objectives normalised by utopia (0) and nadir (1): (F - F^O) / (F^N - F^O) for
+        F_Pi (x), F_Theta (y), F_E2LOG (z), drawn in a PARETO_SIZE cube. Clicking a sphere calls
+        ``on_select(name)`` (the plotly scatter of the plots window cannot report clicks in viser).
+        """
+        if utopia is None or nadir is None or not points:
+            for h in self.pareto.values():
+                h.remove()
+            self.pareto.clear()
+            return
+        t = problem.trajectory
+        origin = np.array([t.box_position_high[0] + 1.0, t.box_position_low[1], 0.0])
+        span = np.maximum(np.abs(np.asarray(nadir) - np.asarray(utopia)), 1e-12)
+        key = (tuple(origin), tuple(np.round(utopia, 9)), tuple(np.round(nadir, 9)), selected,
+               tuple(sorted((n, tuple(np.round(F, 9))) for n, F in points.items())))
+        if key == self._pareto_key:
+            return
+        self._pareto_key = key
+        for h in self.pareto.values():
+            h.remove()
+        self.pareto.clear()
+        self.pareto_callbacks.clear()
+        frame = self.server.scene.add_line_segments(
+            "/pareto/frame", segments(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0], [0, 0, 1]]))
+            * PARETO_SIZE + origin, (120, 120, 120), thickness=1.5)
+        self.pareto["_frame"] = frame
+        for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
+            pos = origin + PARETO_SIZE * 1.08 * np.eye(3)[i]
+            self.pareto[f"_label{i}"] = self.server.scene.add_label(f"/pareto/axis{i}", text, position=tuple(pos))
+        self.pareto["_title"] = self.server.scene.add_label(
+            "/pareto/title", "Pareto (utopia 0, nadir 1): click a point", position=tuple(origin + [0, 0, -0.25]))
+        for name, F in points.items():
+            u = np.clip((np.asarray(F) - np.asarray(utopia)) / span, -0.1, 1.5)
+            radius = 0.09 if name == selected else 0.06
+            h = self.server.scene.add_icosphere(
+                f"/pareto/{name}", radius=radius, color=hex_rgb(kind_color(name)), subdivisions=2,
+                position=tuple(origin + PARETO_SIZE * u))
+
+            def select(_event=None, name=name):
+                on_select(name)
+
+            h.on_click(select)
+            self.pareto[name] = h
+            self.pareto_callbacks[name] = select
 
     # ------------------------------------------------------------------ curves
     def draw_curves(self, trajectories: dict[str, dict], shown: set[str], selected: str | None) -> None:
