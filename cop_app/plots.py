@@ -88,13 +88,20 @@ KIND_LABELS: dict[str, str] = {
 POINT_PALETTE: list[str] = ["#9467bd", "#c39bd3", "#6a3d9a", "#b279a2", "#8e6bbf", "#d4a6e8", "#5e3c99", "#a05195"]
 """Purple-ish palette for user Pareto points ``"point-<id>"`` (cycled by id)."""
 
-COST_COLORS: dict[str, str] = {"sis": KIND_COLORS["sis"], "e2log": KIND_COLORS["e2log"], "cop": KIND_COLORS["cop"]}
-"""Cost-history colours of Fig. 3: SIS cost blue, E2LOG cost orange, COP cost green."""
+COST_COLORS: dict[str, str] = {
+    "sis": KIND_COLORS["sis"],
+    "e2log": KIND_COLORS["e2log"],
+    "cop": KIND_COLORS["cop"],
+    "U": "#9467bd",
+}
+"""Cost-history colours of Fig. 3: SIS cost blue, E2LOG cost orange, COP cost green; a user point's
+own Tchebycheff utility purple."""
 
 COST_LABELS: dict[str, str] = {
     "sis": "U_SIS / U_SIS(0)",
     "e2log": "λ_min(0) / λ_min  (inverse E2LOG)",
     "cop": "U_COP / U_COP(0)",
+    "U": "U_w / U_w(0)  (the point's own utility)",
 }
 """Legend label of each normalised cost history."""
 
@@ -106,7 +113,7 @@ AXIS_TITLES: dict[str, str] = {
 """Axis title of each objective (relative sensitivities, i.e. per unit of p/p_c; brief Sec. 5)."""
 
 _OBJECTIVE_INDEX: dict[str, int] = {"F_Pi": 0, "F_Theta": 1, "F_E2LOG": 2}
-_COST_ORDER: list[str] = ["sis", "e2log", "cop"]
+_COST_ORDER: list[str] = ["sis", "e2log", "cop", "U"]
 _POINT_RE = re.compile(r"^point-(\d+)$")
 _TEMPLATE = "plotly_white"
 _FALLBACK_COLORS: list[str] = ["#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728"]

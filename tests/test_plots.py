@@ -90,7 +90,9 @@ def test_convergence_figure_known_statistics() -> None:
     mean_c, _ = _mean_and_band(fig, plots.COST_LABELS["cop"], xaxis="x3")
     np.testing.assert_allclose(mean_c, [1.0, 0.5, 0.2])
     # One legend entry per cost; the dotted reference line at 1 in every subplot.
-    assert sorted(t.name for t in fig.data if t.showlegend is not False) == sorted(plots.COST_LABELS.values())
+    assert sorted(t.name for t in fig.data if t.showlegend is not False) == sorted(
+        plots.COST_LABELS[c] for c in ("sis", "e2log", "cop")
+    )
     assert [s.y0 for s in fig.layout.shapes] == [1.0, 1.0, 1.0]
     assert all(s.line.dash == "dot" for s in fig.layout.shapes)
     _assert_compact_white(fig)

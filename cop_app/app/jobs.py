@@ -140,6 +140,8 @@ class JobManager:
         self._running: dict[str, _Job] = {}
         self._direct: dict[int, _Job] = {}
         self._pending: dict[str, _Request] = {}
+        self._starting: set[str] = set()
+        """Kinds taken from the waiting slot and being built/submitted (busy, not yet running)."""
         self._completions: collections.deque[_Job] = collections.deque()
         self._jobs: dict[int, _Job] = {}
         self._event_buffer: list[JobEvent] = []
@@ -202,8 +204,8 @@ class JobManager:
         """Whether a job (of ``kind``) runs or waits."""
         with self._cond:
             if kind is None:
-                return bool(self._running or self._pending or self._direct or self._completions)
-            return kind in self._running or kind in self._pending
+                return bool(self._running or self._pending or self._starting or self._direct or self._completions)
+            return kind in self._running or kind in self._pending or kind in self._starting
 
     def wait_idle(self, timeout: float = 60.0, kind: str | None = None) -> bool:
         """Block until nothing (of ``kind``) runs or waits; False on timeout."""
@@ -329,23 +331,29 @@ class JobManager:
                     req = self._pending[kind]
                     if kind not in self._running and req.due <= now:
                         del self._pending[kind]
+                        self._starting.add(kind)  # stays busy between the waiting and running slots
                         starting.append((kind, req))
             for kind, req in starting:
                 try:
-                    spec = req.build()
-                except Exception as exc:  # noqa: BLE001 - a bad request is reported, not fatal
-                    log.exception("building a %s job failed", kind)
-                    self._emit(JobEvent(kind, "failed", label=req.label, message=f"{type(exc).__name__}: {exc}"))
-                    continue
-                if spec is None:
-                    self._emit(JobEvent(kind, "done", label=req.label, message="nothing to do"))
-                    continue
-                with self._cond:
-                    if self._closed:
-                        return
-                    job = self._start_locked(kind, spec)
-                    if job is not None:
-                        self._running[kind] = job
+                    try:
+                        spec = req.build()
+                    except Exception as exc:  # noqa: BLE001 - a bad request is reported, not fatal
+                        log.exception("building a %s job failed", kind)
+                        self._emit(JobEvent(kind, "failed", label=req.label, message=f"{type(exc).__name__}: {exc}"))
+                        continue
+                    if spec is None:
+                        self._emit(JobEvent(kind, "done", label=req.label, message="nothing to do"))
+                        continue
+                    with self._cond:
+                        if self._closed:
+                            return
+                        job = self._start_locked(kind, spec)
+                        if job is not None:
+                            self._running[kind] = job
+                finally:
+                    with self._cond:
+                        self._starting.discard(kind)
+                        self._cond.notify_all()
                 self._flush_events()
 
     def _finish(self, job: _Job) -> None:

@@ -721,8 +721,10 @@ def _convergence_runs(histories: dict[str, dict]) -> dict[str, list[dict]]:
             runs[name] = [{"sis": np.asarray(h["U"]), "e2log": np.asarray(h["F_E2LOG"])}]
         elif name == "e2log":
             runs[name] = [{"e2log": np.asarray(h["F_E2LOG"])}]
-        elif name == "cop" or name.startswith("point-"):
+        elif name == "cop":
             runs[name] = [{"cop": np.asarray(h["U"]), "e2log": np.asarray(h["F_E2LOG"])}]
+        elif name.startswith("point-"):  # its own (w, rho) utility, not U_COP
+            runs[name] = [{"U": np.asarray(h["U"]), "e2log": np.asarray(h["F_E2LOG"])}]
     return runs
 
 
