@@ -266,7 +266,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     basis_all = ca.DM(np.tile(basis_piece, (1, n)))
     selector = ca.DM(np.kron(np.eye(n), np.ones((1, spp))))  # piece -> steps
     p_nom = preset.vehicle.p_nominal
-    scale = ca.DM(np.diag(p_nom) if preset.metrics.sensitivity_scaling == "relative" else np.eye(NP))
+    scale = p_nom if preset.metrics.sensitivity_scaling == "relative" else np.ones(NP)  # column scales D
     v = preset.vehicle
     u_max, u_min = v.u_max, v.u_min
     u_range = u_max - u_min
@@ -303,10 +303,9 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         return Z_all, S_all, U_all, TH_all, REF_all
 
     def sens_norms(S_all, TH_all):
-        pi_n, th_n = [], []
         # Frobenius norms column by column of the stacked sensitivities (vectorised in MX)
-        S3 = ca.vertcat(*[S_all[j * NZ : j * NZ + 3, :] * float(np.diag(scale.full())[j]) for j in range(NP)])
-        T4 = ca.vertcat(*[TH_all[j * NU : (j + 1) * NU, :] * float(np.diag(scale.full())[j]) for j in range(NP)])
+        S3 = ca.vertcat(*[S_all[j * NZ : j * NZ + 3, :] * float(scale[j]) for j in range(NP)])
+        T4 = ca.vertcat(*[TH_all[j * NU : (j + 1) * NU, :] * float(scale[j]) for j in range(NP)])
         pi_n = ca.sqrt(ca.sum1(S3**2) + 1e-30)
         th_n = ca.sqrt(ca.sum1(T4**2) + 1e-30)
         return pi_n, th_n
@@ -385,8 +384,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     )
 
     # Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight count
-    fold = plain_step.mapaccum("plain_fold", N)
-    Zp, Up, Ep = fold(z0, cp_steps, basis_all, ca.repmat(p_plant, 1, N), pc_rep)
+    Zp, Up, Ep = plain_fold(z0, cp_steps, basis_all, ca.repmat(p_plant, 1, N), pc_rep)
     ref_T = _final_reference(s, cp_last)
     e_T = ca.sqrt(ca.sumsqr(Zp[0:3, N - 1] - ref_T[0:3]) + 1e-30)
     err_row = ca.horzcat(Ep, e_T)

@@ -195,10 +195,6 @@ def precondition(preset: Preset, *, method: str | None = None, progress=None, ca
     return run_stage(preset.to_dict(), "init", goal, z_rand, limits, progress, cancel)
 
 
-def _payoff(flight: CompiledFlight, preset: Preset, singles: dict[str, StageResult]) -> np.ndarray:
-    return np.array([singles[n].F for n in SINGLE_STAGES])
-
-
 def plan(
     preset: Preset,
     *,
@@ -216,7 +212,7 @@ def plan(
     if method is not None:
         problem = problem.with_changes(planning={"optimizer": method})
     key = problem.problem_key()
-    flight = get_flight(problem)
+    get_flight(problem)  # build or load the library here once, before executor workers need it
     pd = problem.to_dict()
     limits = _limits(problem, None)
     done: dict[str, StageResult] = {}
@@ -252,7 +248,7 @@ def plan(
         for n in todo:
             finish(run_stage(pd, n, goals[n], z_init, limits, progress, cancel))
 
-    payoff = _payoff(flight, problem, done)
+    payoff = np.array([done[n].F for n in SINGLE_STAGES])  # row j: F at a_j^O
     utopia = np.diag(payoff).copy()
     nadir = payoff.max(axis=0)
     rho = problem.planning.rho
