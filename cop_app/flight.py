@@ -193,11 +193,41 @@ def _stage_basis(s: FlightStructure) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- symbolic steps
-def _reference(cp, basis, stage: int, d: int):
-    """(10,) reference at one RK4 stage from the piece's control points cp ((d+1)*4,)."""
+NSTAGE_REF = 3 * NREF
+"""References per RK4 step: at t_k, t_k + dt/2 and t_k + dt (the two middle stages share one)."""
+
+
+_SX_OPTIONS = {"cse": True, "der_options": {"cse": True}}
+"""Common-subexpression elimination on every step function and its derivatives. With the nominal
+parameters folded in and the references computed outside the step, the reverse sweep of the
+sensitivity step went from 26,203 to 17,404 operations and the plain step from 1,700 to 1,161
+(paper preset; ``Function.n_instructions``)."""
+
+
+def _reference_function(s: FlightStructure) -> ca.Function:
+    """One piece's control points ((d+1)*4,) -> its steps' references (30, steps_per_piece).
+
+    Row block ``k`` of column ``j`` is the (10,) reference r_d, v_d, a_d, yaw_d at RK4 stage ``k``
+    of step ``j``. The reference does not depend on the flight, so it is computed once per
+    trajectory, outside the per-step (and per-flight) loop: an SX step (scalar code, faster here
+    than CasADi's sparse matrix product) mapped over the piece's steps with the constant basis.
+    """
+    d = s.degree
+    cp, basis = ca.SX.sym("cp", (d + 1) * 4), ca.SX.sym("basis", 9 * (d + 1))
     P = ca.reshape(cp, 4, d + 1)  # column j: control point j (x, y, z, yaw)
-    vals = [P @ basis[(stage * 3 + k) * (d + 1) : (stage * 3 + k + 1) * (d + 1)] for k in range(3)]
-    return ca.vertcat(vals[0][0:3], vals[1][0:3], vals[2][0:3], vals[0][3])
+
+    def value(stage: int, order: int, rows: slice):
+        k = stage * 3 + order
+        return P[rows, :] @ basis[k * (d + 1) : (k + 1) * (d + 1)]
+
+    out = []
+    for stage in range(3):
+        pos = value(stage, 0, slice(0, 4))
+        out += [pos[0:3], value(stage, 1, slice(0, 3)), value(stage, 2, slice(0, 3)), pos[3]]
+    step = ca.Function("step_references", [cp, basis], [ca.vertcat(*out)], _SX_OPTIONS)
+    steps = step.map("piece_steps", "serial", s.steps_per_piece, [0], [])
+    cp_mx = ca.MX.sym("cp", (d + 1) * 4)
+    return ca.Function("piece_references", [cp_mx], [steps(cp_mx, ca.DM(_stage_basis(s)))])
 
 
 def _closed_loop(z, ref, p, p_c, preset: Preset):
@@ -215,24 +245,28 @@ def _rk4(z, refs, p, p_c, preset: Preset, dt: float):
 
 
 def _step_functions(s: FlightStructure) -> tuple[ca.Function, ca.Function]:
-    """SX step functions: with sensitivities (nominal planning) and without (Monte Carlo)."""
-    preset, d = s.preset, s.degree
+    """SX step functions: with sensitivities (nominal planning) and without (Monte Carlo).
+
+    Both take the step's three stage references (30,). The controller runs at the nominal
+    ``p_c`` and the sensitivities are only ever taken at the nominal plant, so both are numeric
+    constants here and fold into the expression graph.
+    """
+    preset = s.preset
+    p_nom = ca.DM(preset.vehicle.p_nominal)
     z, S = ca.SX.sym("z", NZ), ca.SX.sym("S", NZ * NP)
-    cp, basis = ca.SX.sym("cp", (d + 1) * 4), ca.SX.sym("basis", 9 * (d + 1))
-    p, p_c = ca.SX.sym("p", NP), ca.SX.sym("p_c", NP)
-    refs = [_reference(cp, basis, k, d) for k in range(3)]
-    z_next, u = _rk4(z, refs, p, p_c, preset, s.dt)
+    ref3, p = ca.SX.sym("refs", NSTAGE_REF), ca.SX.sym("p", NP)
+    refs = [ref3[k * NREF : (k + 1) * NREF] for k in range(3)]
+    z_next, u = _rk4(z, refs, p, p_nom, preset, s.dt)
     Sm = ca.reshape(S, NZ, NP)
-    # forward-mode directional derivatives: [dPhi/dz, dPhi/dp] [S; I] without forming dPhi/dz
-    S_next = ca.jtimes(z_next, ca.vertcat(z, p), ca.vertcat(Sm, ca.DM.eye(NP)))
-    theta = ca.jtimes(u, z, Sm)
+    # one forward-mode sweep, no dPhi/dz formed: [dPhi/dz, dPhi/dp] [S; I] and du/dz S (u does not
+    # depend on the plant's p) share every intermediate derivative
+    D = ca.jtimes(ca.vertcat(z_next, u), ca.vertcat(z, p), ca.vertcat(Sm, ca.DM.eye(NP)))
+    S_next, theta = D[:NZ, :], D[NZ:, :]
+    outs = [z_next, ca.reshape(S_next, NZ * NP, 1), u, ca.reshape(theta, NU * NP, 1)]
+    at_p = ca.Function("sens_at_p", [z, S, ref3, p], outs)
+    sens = ca.Function("sens_step", [z, S, ref3], at_p(z, S, ref3, p_nom), _SX_OPTIONS)
     err = ca.sqrt(ca.sumsqr(z[0:3] - refs[0][0:3]) + 1e-30)  # norm_2 has a NaN derivative at 0 (t = 0)
-    sens = ca.Function(
-        "sens_step",
-        [z, S, cp, basis, p, p_c],
-        [z_next, ca.reshape(S_next, NZ * NP, 1), u, ca.reshape(theta, NU * NP, 1), refs[0]],
-    )
-    plain = ca.Function("plain_step", [z, cp, basis, p, p_c], [z_next, u, err])
+    plain = ca.Function("plain_step", [z, ref3, p], [z_next, u, err], _SX_OPTIONS)
     return sens, plain
 
 
@@ -259,12 +293,9 @@ class SymbolicFlight:
 
 def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     """Build every MX function of a structure (see :class:`CompiledFlight` for signatures)."""
-    preset, d, n, N, spp = s.preset, s.degree, s.pieces, s.n_steps, s.steps_per_piece
+    preset, d, n, N = s.preset, s.degree, s.pieces, s.n_steps
     sens_step, plain_step = _step_functions(s)
     C_int, C_start, C_final = _control_point_operator(s)
-    basis_piece = _stage_basis(s)
-    basis_all = ca.DM(np.tile(basis_piece, (1, n)))
-    selector = ca.DM(np.kron(np.eye(n), np.ones((1, spp))))  # piece -> steps
     p_nom = preset.vehicle.p_nominal
     scale = p_nom if preset.metrics.sensitivity_scaling == "relative" else np.ones(NP)  # column scales D
     v = preset.vehicle
@@ -279,14 +310,13 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     final = target + ca.vertcat(offset, 0)
     cps = C_int @ a + C_start @ start + C_final @ final  # (n*(d+1)*4,) piece-major
     cp_pieces = ca.reshape(cps, (d + 1) * 4, n)
-    cp_steps = cp_pieces @ selector  # ((d+1)*4, N)
+    refs_all = _reference_function(s).map(n)(cp_pieces)  # (30, N): stage references of every step
     cp_last = cp_pieces[:, n - 1]
     z0 = ca.vertcat(start[0:3], ca.DM.zeros(3, 1), ca.cos(start[3] / 2), 0, 0, ca.sin(start[3] / 2), ca.DM.zeros(6, 1))
-    pc_rep = ca.repmat(ca.DM(p_nom), 1, N)
 
-    def nominal_flight(p_vec):
+    def nominal_flight():
         fold = sens_step.mapaccum("sens_fold", N, 2)  # both z and S are accumulators
-        Z, Sa, U, TH, REF = fold(z0, ca.DM.zeros(NZ * NP, 1), cp_steps, basis_all, ca.repmat(p_vec, 1, N), pc_rep)
+        Z, Sa, U, TH = fold(z0, ca.DM.zeros(NZ * NP, 1), refs_all)
         zN, SN = Z[:, N - 1], Sa[:, N - 1]
         ref_T = _final_reference(s, cp_last)
         # controller output and Theta at the final sample t = T
@@ -299,7 +329,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         S_all = ca.horzcat(ca.DM.zeros(NZ * NP, 1), Sa)
         U_all = ca.horzcat(U, uT)
         TH_all = ca.horzcat(TH, thT)
-        REF_all = ca.horzcat(REF, ref_T)
+        REF_all = ca.horzcat(refs_all[0:NREF, :], ref_T)
         return Z_all, S_all, U_all, TH_all, REF_all
 
     def sens_norms(S_all, TH_all):
@@ -313,7 +343,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     def trapz(row):
         return s.dt * (ca.sum2(row) - 0.5 * (row[0] + row[row.shape[1] - 1]))
 
-    Z_all, S_all, U_all, TH_all, REF_all = nominal_flight(ca.DM(p_nom))
+    Z_all, S_all, U_all, TH_all, REF_all = nominal_flight()
     pi_n, th_n = sens_norms(S_all, TH_all)
     F_pi, F_theta = trapz(pi_n), trapz(th_n)
 
@@ -361,7 +391,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         "jac_sens", ins, [ca.vertcat(F_pi, F_theta), J_sens.T], ["dec", "start", "target"], ["F", "J"]
     )
     plain_fold = plain_step.mapaccum("plain_fold", N)
-    Zq, Uq, _ = plain_fold(z0, cp_steps, basis_all, ca.repmat(ca.DM(p_nom), 1, N), pc_rep)
+    Zq, Uq, _ = plain_fold(z0, refs_all, ca.repmat(ca.DM(p_nom), 1, N))
     zs, rs = ca.MX.sym("zs", NZ), ca.MX.sym("rs", NREF)
     uT_plain = ca.Function(
         "final_u_plain",
@@ -383,19 +413,32 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S"],
     )
 
-    # Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight count
-    Zp, Up, Ep = plain_fold(z0, cp_steps, basis_all, ca.repmat(p_plant, 1, N), pc_rep)
-    ref_T = _final_reference(s, cp_last)
-    e_T = ca.sqrt(ca.sumsqr(Zp[0:3, N - 1] - ref_T[0:3]) + 1e-30)
-    err_row = ca.horzcat(Ep, e_T)
+    # Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight count.
+    # The references, start state and final reference are shared: computed once, outside the map.
+    refs_in, z0_in, refT_in = ca.MX.sym("refs", NSTAGE_REF, N), ca.MX.sym("z0", NZ), ca.MX.sym("ref_T", NREF)
+
+    def error_row(Zp, Ep, ref_end):
+        """Position error at every sample: the fold's per-step errors and the one at t = T."""
+        return ca.horzcat(Ep, ca.sqrt(ca.sumsqr(Zp[0:3, N - 1] - ref_end[0:3]) + 1e-30))
+
+    Zp, Up, Ep = plain_fold(z0_in, refs_in, ca.repmat(p_plant, 1, N))
+    err_row = error_row(Zp, Ep, refT_in)
     mean_err = trapz(err_row) / preset.trajectory.duration_s
-    max_err = ca.mmax(err_row)
-    u_peak = ca.mmax(Up)
-    single = ca.Function("perturbed_one", [dec, start, target, p_plant], [mean_err, max_err, u_peak, Zp[:, N - 1]])
+    single = ca.Function(
+        "perturbed_one",
+        [refs_in, z0_in, refT_in, p_plant],
+        [mean_err, ca.mmax(err_row), ca.mmax(Up), Zp[:, N - 1]],
+    )
     M = preset.evaluation.flights
-    fns["perturbed"] = single.map("perturbed", "serial", M, [0, 1, 2], [])
+    P_plant = ca.MX.sym("P", NP, M)
+    ref_T = _final_reference(s, cp_last)
+    batch = single.map("perturbed_map", "serial", M, [0, 1, 2], [])(refs_all, z0, ref_T, P_plant)
+    fns["perturbed"] = ca.Function("perturbed", [dec, start, target, P_plant], batch)
+    Zf, Uf, Ef = plain_fold(z0, refs_all, ca.repmat(p_plant, 1, N))
     fns["flight"] = ca.Function(
-        "flight", [dec, start, target, p_plant], [ca.horzcat(z0, Zp), ca.horzcat(Up, Up[:, N - 1]), err_row]
+        "flight",
+        [dec, start, target, p_plant],
+        [ca.horzcat(z0, Zf), ca.horzcat(Uf, Uf[:, N - 1]), error_row(Zf, Ef, ref_T)],
     )
     return SymbolicFlight(functions=fns)
 

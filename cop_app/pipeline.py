@@ -335,6 +335,23 @@ def computed_points(result: PlanResult, store=None) -> list[StageResult]:
     return pts
 
 
+def _warm_start(result: PlanResult, store, w: np.ndarray, rho: float, normalised: bool) -> np.ndarray:
+    """Start of a new point: the computed point with the lowest utility U_w,ρ at its own F.
+
+    The objective values of every computed point are known, so ranking them costs no flight; a
+    tie goes to the nearest weights. With no usable point, a_INIT.
+    """
+    candidates = [p for p in computed_points(result, store) if p.weights is not None and p.result.ok]
+    if not candidates:
+        return result.stages["init"].z
+
+    def rank(p: StageResult) -> tuple[float, float]:
+        u = tch.tchebycheff(p.F, result.utopia, result.nadir, w, rho, normalised)
+        return u, float(np.linalg.norm(np.asarray(p.weights) - w))
+
+    return min(candidates, key=rank).z
+
+
 def pareto_point(
     result: PlanResult,
     weights,
@@ -347,12 +364,12 @@ def pareto_point(
     normalised: bool | None = None,
     max_evals: int | None = None,
 ) -> StageResult:
-    """A new (w, ρ) Pareto point from the cached utopia and nadir, warm-started nearby.
+    """A new (w, ρ) Pareto point from the cached utopia and nadir, warm-started.
 
     Its budget is ``planning.point_max_evals`` (default 40) unless ``max_evals`` is given: a point
-    starts from the computed point with the nearest weights, so it needs fewer evaluations than a
-    stage that starts from a_INIT (``cop-app bench`` prints the utility reached against the full
-    stage budget).
+    starts from the computed point that is best for its own utility (:func:`_warm_start`), so it
+    needs fewer evaluations than a stage that starts from a_INIT (``cop-app bench`` prints the
+    utility reached against the full stage budget).
     """
     w = tch.validate_weights(weights)
     rho = tch.validate_rho(result.preset.planning.rho if rho is None else rho)
@@ -361,13 +378,8 @@ def pareto_point(
     problem = result.preset
     if method is not None:
         problem = problem.with_changes(planning={"optimizer": method})
-    candidates = [p for p in computed_points(result, store) if p.weights is not None and p.result.ok]
-    if candidates:
-        nearest = min(candidates, key=lambda p: float(np.linalg.norm(np.asarray(p.weights) - w)))
-        z0 = nearest.z
-    else:
-        z0 = result.stages["init"].z
     norm = problem.planning.rho_normalised if normalised is None else normalised
+    z0 = _warm_start(result, store, w, rho, norm)
     goal = Goal(
         "tchebycheff",
         weights=tuple(w),

@@ -254,11 +254,13 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
         err = np.linalg.norm(J[k] - fd[k]) / np.linalg.norm(J[k])
         assert err < 1e-6, f"{name}: gradient relative error {err:.2e} against central differences"
 
-    # the vjp's own F, g are the objectives'; a mixed seed is the same combination of rows
+    # the vjp's own F, g are the objectives'; a mixed seed is the same combination of rows. The
+    # constraints come from the plain flight there and from the sensitivity flight here: the same
+    # arithmetic in another order, so the end offsets (r(T) - target, r ~ 1 m) agree to a few ulp of 1 m
     w = np.random.default_rng(7).normal(size=(7, 2))
     F, g, rows = demo_flight.vjp(z, start, target, w)
     np.testing.assert_allclose(F, F0, rtol=1e-14)
-    np.testing.assert_allclose(g, g0, rtol=1e-14, atol=1e-16)
+    np.testing.assert_allclose(g, g0, rtol=1e-13, atol=1e-14)
     np.testing.assert_allclose(rows, w.T @ J, rtol=1e-9, atol=1e-12 * np.abs(w.T @ J).max())
 
 

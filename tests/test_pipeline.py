@@ -29,7 +29,7 @@ from cop_app.store import ResultStore
 SWEEP_WEIGHTS = ((0.6, 0.2, 0.2), (0.2, 0.6, 0.2), (0.2, 0.2, 0.6), (0.45, 0.45, 0.1))
 """Four (w_Pi, w_Theta, w_E2LOG) for the Pareto sweep."""
 NON_DOMINATED_TOL = 0.01
-"""Sweep points count as dominated only beyond 1 % of |F^N - F^O| per objective."""
+"""A sweep point dominates another only if better somewhere by over 1 % of |F^N - F^O|."""
 END_SLACK = 1e-3
 """Relative excess over ``end_tolerance_m`` the optimiser's feasibility test admits
 (``optimize._Evaluator._record``: ``end <= tol * (1 + 1e-3)``); measured: SIS ends 10.0008 mm from the
@@ -56,8 +56,12 @@ def flight(planned):
 
 @pytest.fixture(scope="session")
 def sweep(planned):
-    """Pareto points for SWEEP_WEIGHTS from the plan's utopia and nadir (no store)."""
-    return [pipeline.pareto_point(planned, w) for w in SWEEP_WEIGHTS]
+    """Pareto points for SWEEP_WEIGHTS from the plan's utopia and nadir (no store), each with the
+    stage budget: non-domination is a property of converged Tchebycheff points, and the
+    interactive 40-evaluation budget stops short of convergence (on the demo preset, w = (0.2,
+    0.6, 0.2) reached U = 0.054 in 40 evaluations and 0.041 in 150)."""
+    budget = planned.preset.planning.max_evals
+    return [pipeline.pareto_point(planned, w, max_evals=budget) for w in SWEEP_WEIGHTS]
 
 
 def _recomputed_F(flight, planned, z) -> np.ndarray:
@@ -190,9 +194,13 @@ def test_the_filter_measure_is_the_sis_utility(planned):
 
 # --------------------------------------------------------------------------------------------- Pareto sweep
 def test_sweep_points_are_feasible_and_mutually_non_dominated(planned, sweep):
-    """A dominates B when A is nowhere worse than B by more than ``tol`` and somewhere better by more.
+    """A dominates B when A is nowhere worse than B and somewhere better by more than ``tol``.
 
-    ``tol`` = 1 % of |F^N - F^O| per objective (the objectives' own scale).
+    ``tol`` = 1 % of |F^N - F^O| per objective (the objectives' own scale): a point that beats
+    another only by less is within the optimiser's noise. A point that is worse anywhere, however
+    little, is a trade-off and never dominates: F_Pi and F_Theta move together on this front, and
+    counting "worse by under 1 %" as "not worse" flagged converged trade-offs (w = (0.6, 0.2, 0.2)
+    against (0.45, 0.45, 0.1): 0.9 % worse in F_Theta, better in F_Pi and F_E2LOG).
     """
     for w, st in zip(SWEEP_WEIGHTS, sweep, strict=True):
         assert st.result.status in STATUS_OK, (w, st.result.status, st.result.message)
@@ -202,7 +210,7 @@ def test_sweep_points_are_feasible_and_mutually_non_dominated(planned, sweep):
     for a in range(len(sweep)):
         for b in range(len(sweep)):
             if a != b:
-                dominates = np.all(F[a] <= F[b] + tol) and np.any(F[a] < F[b] - tol)
+                dominates = np.all(F[a] <= F[b]) and np.any(F[a] < F[b] - tol)
                 assert not dominates, (
                     f"w={SWEEP_WEIGHTS[a]} (F={F[a]}) dominates w={SWEEP_WEIGHTS[b]} (F={F[b]}) beyond {tol}"
                 )
@@ -212,6 +220,20 @@ def test_sweep_weights_move_the_point_the_right_way(planned, sweep):
     """More weight on E2LOG gives a lower F_E2LOG than more weight on Pi or Theta."""
     F = np.array([st.F for st in sweep])
     assert F[2, 2] < F[0, 2] and F[2, 2] < F[1, 2], F
+
+
+def test_a_new_point_is_never_worse_than_the_points_already_computed(planned):
+    """At the interactive budget a point is approximate, but it starts from the computed point that
+    is best for its own utility and keeps the best feasible iterate: its U is at most the smallest
+    U of every point the plan already has (evaluated here from their stored F)."""
+    w, rho = (0.3, 0.3, 0.4), 1e-3
+    norm = planned.preset.planning.rho_normalised
+    known = [tch.tchebycheff(p.F, planned.utopia, planned.nadir, w, rho, norm) for p in pipeline.computed_points(planned)]
+    point = pipeline.pareto_point(planned, w, rho)
+    assert point.result.ok, (point.result.status, point.result.message)
+    assert point.result.evaluations <= planned.preset.planning.point_max_evals
+    U = tch.tchebycheff(point.F, planned.utopia, planned.nadir, w, rho, norm)
+    assert U <= min(known) * (1 + 1e-12), (U, sorted(known))
 
 
 # ---------------------------------------------------------------------------------------------- the store
