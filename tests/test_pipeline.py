@@ -228,7 +228,9 @@ def test_a_new_point_is_never_worse_than_the_points_already_computed(planned):
     U of every point the plan already has (evaluated here from their stored F)."""
     w, rho = (0.3, 0.3, 0.4), 1e-3
     norm = planned.preset.planning.rho_normalised
-    known = [tch.tchebycheff(p.F, planned.utopia, planned.nadir, w, rho, norm) for p in pipeline.computed_points(planned)]
+    known = [
+        tch.tchebycheff(p.F, planned.utopia, planned.nadir, w, rho, norm) for p in pipeline.computed_points(planned)
+    ]
     point = pipeline.pareto_point(planned, w, rho)
     assert point.result.ok, (point.result.status, point.result.message)
     assert point.result.evaluations <= planned.preset.planning.point_max_evals

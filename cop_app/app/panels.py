@@ -781,7 +781,13 @@ def populate_scene(scene: SceneView, studio: Studio) -> Panel:
             drawn["problem"] = key
         scene.draw_curves(trajectories, shown, sel)
         scene.draw_selected(sel if sel in trajectories else None, trajectories.get(sel))
-        scene.draw_pareto(problem, points, None if plan is None else plan.utopia, None if plan is None else plan.nadir,
-                          sel, studio.select)
+        scene.draw_pareto(
+            problem,
+            points,
+            None if plan is None else plan.utopia,
+            None if plan is None else plan.nadir,
+            sel,
+            studio.select,
+        )
 
     return Panel("scene", frozenset({"scene", "selection", "problem", "points"}), draw, {})

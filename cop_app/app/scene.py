@@ -207,7 +207,9 @@ class SceneView:
         self.server.initial_camera.position = tuple(mid + np.array([-0.9, -1.6, 1.1]) * span * 1.3)
 
     # ------------------------------------------------------------------ Pareto inset
-    def draw_pareto(self, problem, points: dict[str, np.ndarray], utopia, nadir, selected: str | None, on_select) -> None:
+    def draw_pareto(
+        self, problem, points: dict[str, np.ndarray], utopia, nadir, selected: str | None, on_select
+    ) -> None:
         """A clickable 3-D Pareto scatter beside the admissible box: a sphere per computed point.
 
         Axes are the objectives normalised by utopia (0) and nadir (1): (F - F^O) / (F^N - F^O) for
@@ -222,8 +224,13 @@ class SceneView:
         t = problem.trajectory
         origin = np.array([t.box_position_high[0] + 1.0, t.box_position_low[1], 0.0])
         span = np.maximum(np.abs(np.asarray(nadir) - np.asarray(utopia)), 1e-12)
-        key = (tuple(origin), tuple(np.round(utopia, 9)), tuple(np.round(nadir, 9)), selected,
-               tuple(sorted((n, tuple(np.round(F, 9))) for n, F in points.items())))
+        key = (
+            tuple(origin),
+            tuple(np.round(utopia, 9)),
+            tuple(np.round(nadir, 9)),
+            selected,
+            tuple(sorted((n, tuple(np.round(F, 9))) for n, F in points.items())),
+        )
         if key == self._pareto_key:
             return
         self._pareto_key = key
@@ -232,20 +239,29 @@ class SceneView:
         self.pareto.clear()
         self.pareto_callbacks.clear()
         frame = self.server.scene.add_line_segments(
-            "/pareto/frame", segments(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0], [0, 0, 1]]))
-            * PARETO_SIZE + origin, (120, 120, 120), thickness=1.5)
+            "/pareto/frame",
+            segments(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0], [0, 0, 1]])) * PARETO_SIZE
+            + origin,
+            (120, 120, 120),
+            thickness=1.5,
+        )
         self.pareto["_frame"] = frame
         for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
             pos = origin + PARETO_SIZE * 1.08 * np.eye(3)[i]
             self.pareto[f"_label{i}"] = self.server.scene.add_label(f"/pareto/axis{i}", text, position=tuple(pos))
         self.pareto["_title"] = self.server.scene.add_label(
-            "/pareto/title", "Pareto (utopia 0, nadir 1): click a point", position=tuple(origin + [0, 0, -0.25]))
+            "/pareto/title", "Pareto (utopia 0, nadir 1): click a point", position=tuple(origin + [0, 0, -0.25])
+        )
         for name, F in points.items():
             u = np.clip((np.asarray(F) - np.asarray(utopia)) / span, -0.1, 1.5)
             radius = 0.09 if name == selected else 0.06
             h = self.server.scene.add_icosphere(
-                f"/pareto/{name}", radius=radius, color=hex_rgb(kind_color(name)), subdivisions=2,
-                position=tuple(origin + PARETO_SIZE * u))
+                f"/pareto/{name}",
+                radius=radius,
+                color=hex_rgb(kind_color(name)),
+                subdivisions=2,
+                position=tuple(origin + PARETO_SIZE * u),
+            )
 
             def select(_event=None, name=name):
                 on_select(name)
