@@ -26,8 +26,23 @@ from typing import Any
 
 import numpy as np
 
-PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
-"""Presets shipped with the repository (``presets/*.toml``)."""
+
+def data_dir(name: str) -> Path:
+    """A shipped data directory, ``presets`` or ``static``.
+
+    A wheel carries them inside the package (``pyproject.toml`` maps the repository's top-level
+    ``presets/`` and ``static/`` to ``cop_app/presets`` and ``cop_app/static``); a checkout or an
+    editable install reads the repository's own.
+    """
+    package = Path(__file__).resolve().parent
+    for candidate in (package / name, package.parent / name):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError(f"{name}/ is neither in {package} nor beside it: the installation is incomplete")
+
+
+PRESET_DIR = data_dir("presets")
+"""Presets shipped with COP Studio (``presets/*.toml``)."""
 
 MODEL_VERSION = "cop-model-1"
 """Bumped whenever a change to the numerics changes results; part of every cache key."""

@@ -20,14 +20,14 @@ from __future__ import annotations
 import math
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import viser
 
+from cop_app.config import data_dir
 from cop_app.plots import kind_color
 
-GLB_PATH = Path(__file__).resolve().parents[2] / "static" / "quadrotor.glb"
+GLB_PATH = data_dir("static") / "quadrotor.glb"
 ANIMATION_HZ = 25.0
 MAX_SEGMENTS = 150
 """Curves are decimated to at most this many segments (the animation uses every sample): wide lines
