@@ -229,9 +229,9 @@ def _vjp_jacobian(flight: CompiledFlight, z, start, target) -> np.ndarray:
 def test_objective_and_constraint_gradients_match_central_differences(demo_flight, demo_preset):
     """d(F_Pi, F_Theta, F_E2LOG, g)/dz by reverse mode against central differences, step 1e-4.
 
-    Measured (norm-wise, per output): 3e-9, 1e-9, 4e-10, 1e-9, 2e-11, 2e-11, 1e-11 at a step of
-    1e-4 (the way-point entries are O(1) m, m/s, m/s^2); 1e-3 is truncation-limited (3e-7),
-    1e-6 round-off-limited (2e-8).
+    Measured (norm-wise, per output): 5e-10, 7e-10, 1e-9, 5e-8, 2e-11, 2e-11, 1e-11 at a step of
+    1e-4 (the way-point entries are O(1) m, m/s, m/s^2). The rotor aggregate (KS, beta = 200) is
+    truncation-limited: its error falls as h^2 (8e-7 at 4e-4, 6e-10 at 1e-5).
     """
     s = demo_flight.structure
     z = _random_decision(s, seed=1)
