@@ -44,7 +44,7 @@ def data_dir(name: str) -> Path:
 PRESET_DIR = data_dir("presets")
 """Presets shipped with COP Studio (``presets/*.toml``)."""
 
-MODEL_VERSION = "cop-model-1"
+MODEL_VERSION = "cop-model-2"
 """Bumped whenever a change to the numerics changes results; part of every cache key."""
 
 

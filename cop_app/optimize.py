@@ -38,6 +38,12 @@ from cop_app.flight import CompiledFlight
 OBJECTIVE_NAMES = ("F_Pi", "F_Theta", "F_E2LOG")
 FIRST_STEP = 0.05
 """Length of SLSQP's first step in scaled [0, 1] variables (sets the objective scale)."""
+SOLVER_BACKOFF = (2e-3, 0.9)
+"""What the solver is asked for, against what counts as feasible: the rotor aggregate must be below
+-2e-3 (feasible: <= 0) and the end within 0.9 end_tolerance_m (feasible: within it). SQP iterates
+approach an active constraint from outside; without the back-off most of them missed the true
+limits by a few per cent (the end at 10.2-10.8 mm for 10 mm), so a run kept an early feasible
+iterate as its best for dozens of evaluations."""
 STATUS_OK = ("converged", "max_evals", "max_time")
 """Statuses of a usable (feasible) result; others: infeasible, diverged, failed, cancelled."""
 
@@ -130,6 +136,7 @@ class _Evaluator:
         self.flight, self.start, self.target, self.goal = flight, start, target, goal
         self.lo, self.hi, self.span = lo, hi, hi - lo
         self.tol2 = flight.preset.trajectory.end_tolerance_m**2
+        self.solver_tol2 = (SOLVER_BACKOFF[1] * flight.preset.trajectory.end_tolerance_m) ** 2
         self.cancel, self.progress, self.label = cancel, progress, label
         self.rows: dict[str, list] = {
             k: [] for k in ("U", "F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "end_error_m", "feasible", "z")
@@ -166,8 +173,8 @@ class _Evaluator:
         return self._grads
 
     def constraint_values(self, g):
-        """Scaled constraints (rotor KS, end) <= 0."""
-        return np.array([g[0], float(np.dot(g[1:4], g[1:4])) / self.tol2 - 1.0])
+        """Scaled constraints (rotor KS, end) <= 0 as the solver sees them (:data:`SOLVER_BACKOFF`)."""
+        return np.array([g[0] + SOLVER_BACKOFF[0], float(np.dot(g[1:4], g[1:4])) / self.solver_tol2 - 1.0])
 
     def _record(self, x, F, g):
         self.evaluations += 1
@@ -271,7 +278,7 @@ def optimize(
             _, g, _, dg_rotor, dend = ev.gradients(x)
             grad[:] = 0.0
             grad[0, :n] = dg_rotor
-            grad[1, :n] = dend / ev.tol2
+            grad[1, :n] = dend / ev.solver_tol2
         else:
             _, g = ev.values(x)
         c = ev.constraint_values(g)

@@ -339,11 +339,14 @@ def _warm_start(result: PlanResult, store, w: np.ndarray, rho: float, normalised
     """Start of a new point: the computed point with the lowest utility U_w,ρ at its own F.
 
     The objective values of every computed point are known, so ranking them costs no flight; a
-    tie goes to the nearest weights. With no usable point, a_INIT.
+    tie goes to the nearest weights (a_INIT ranks with equal weights). With no usable point, a_INIT.
     """
+    init = result.stages["init"]
     candidates = [p for p in computed_points(result, store) if p.weights is not None and p.result.ok]
+    if init.result.ok:
+        candidates.append(StageResult("init", init.result, (1 / 3, 1 / 3, 1 / 3), None, init.accepted))
     if not candidates:
-        return result.stages["init"].z
+        return init.z
 
     def rank(p: StageResult) -> tuple[float, float]:
         u = tch.tchebycheff(p.F, result.utopia, result.nadir, w, rho, normalised)

@@ -40,6 +40,8 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
+from cop_app import tchebycheff as tch
+
 __all__ = [
     "AXIS_TITLES",
     "COST_COLORS",
@@ -412,7 +414,9 @@ def pareto_figure(
     Returns:
         A figure with one marker trace per kind (display order), then the utopia and nadir traces.
         In a kind's trace, ``customdata[i]`` is the i-th point's ``id`` (None without one), for click
-        selection; hover shows the label and all three objectives.
+        selection; hover shows the label and all three objectives. A point dominated by another
+        point of ``points`` (:func:`cop_app.tchebycheff.dominators`) is drawn as an open circle and
+        its hover names the dominating points.
 
     Raises:
         ValueError: an unknown axis name or a point whose ``F`` is not of shape (3,).
@@ -429,19 +433,35 @@ def pareto_figure(
         groups.setdefault(str(p["kind"]), []).append(p)
 
     fig = go.Figure()
+    # dominated points (by any other point shown, in all three objectives) are drawn hollow
+    dominated_by = {
+        id(p): [str(points[a]["label"]) for a in doms]
+        for p, doms in zip(points, tch.dominators([p["F"] for p in points]), strict=True)
+    }
     for kind in sort_kinds(list(groups)):
         pts = groups[kind]
         Fs = np.array([np.asarray(p["F"], dtype=float) for p in pts])
         name = kind_label(kind) if kind in KIND_LABELS or len(pts) != 1 else str(pts[0]["label"])
+        doms = [dominated_by[id(p)] for p in pts]
+        hover = [_objective_hover(str(p["label"]), F) for p, F in zip(pts, Fs, strict=True)]
+        hover = [
+            h + (f"<br><i>dominated by {html.escape(', '.join(d))}</i>" if d else "")
+            for h, d in zip(hover, doms, strict=True)
+        ]
         fig.add_trace(
             go.Scatter(
                 x=Fs[:, ix],
                 y=Fs[:, iy],
                 mode="markers",
                 name=name,
-                marker={"color": kind_color(kind), "size": 11, "line": {"color": "white", "width": 1}},
+                marker={
+                    "color": kind_color(kind),
+                    "size": 11,
+                    "symbol": ["circle-open" if d else "circle" for d in doms],
+                    "line": {"color": [kind_color(kind) if d else "white" for d in doms], "width": 1},
+                },
                 customdata=[int(p["id"]) if p.get("id") is not None else None for p in pts],
-                hovertext=[_objective_hover(str(p["label"]), F) for p, F in zip(pts, Fs, strict=True)],
+                hovertext=hover,
                 hoverinfo="text",
             )
         )

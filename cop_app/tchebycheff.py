@@ -81,3 +81,23 @@ def weighted_sum(F, utopia, nadir, weights) -> float:
     """Linear scalarisation Σ λ_i (F_i - F_i^O) (the paper's LSP baseline)."""
     lam = scales(weights, utopia, nadir)
     return float(np.sum(lam * (np.asarray(F, float) - np.asarray(utopia, float))))
+
+
+def dominators(F) -> list[list[int]]:
+    """For each row of F (n, 3), the indices of the rows that dominate it.
+
+    Row a dominates row b when it is nowhere worse and somewhere strictly better (minimisation).
+    Rows with a non-finite entry neither dominate nor are dominated. The optimiser is local, so a
+    point computed later can dominate an earlier one; the dashboard marks such points.
+    """
+    F = np.asarray(F, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(F), axis=1)
+    out: list[list[int]] = []
+    for b in range(len(F)):
+        if not ok[b]:
+            out.append([])
+            continue
+        no_worse = np.all(F <= F[b], axis=1) & ok
+        better = np.any(F < F[b], axis=1)
+        out.append([int(a) for a in np.flatnonzero(no_worse & better)])
+    return out

@@ -213,3 +213,30 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
         wait_for(lambda: studio.state.selected == "sis", 10, "selection by a click on the SIS sphere")
     finally:
         server.stop()
+
+
+def test_points_table_marks_a_dominated_point_and_names_the_dominating_one(studio):
+    """A point worse than the COP stage in all three objectives gets ⊘ with COP named; the COP row
+    itself is not marked by it."""
+    import dataclasses
+    import re
+
+    from cop_app.app.panels import points_html
+    from cop_app.pipeline import StageResult
+
+    s = studio.state
+    with s.lock:
+        cop = s.stages["cop"]
+        worse = dataclasses.replace(cop.result, F=np.asarray(cop.F) + np.array([1.0, 1.0, 1.0]))
+        s.points["point-999"] = StageResult("point-999", worse, cop.weights, cop.rho, False, 999)
+        try:
+            text = points_html(s)
+        finally:
+            del s.points["point-999"]
+    rows = {re.sub(r"<[^>]+>", "", r.split("</td>")[1]).strip(): r for r in text.split("<tr")[2:]}
+    point_row = next(r for label, r in rows.items() if label.startswith("Point 999"))
+    assert 'class="dom"' in point_row
+    by = re.search(r'title="dominated by ([^"]*)"', point_row).group(1)
+    assert "COP" in by.split(", ")
+    cop_row = next(r for label, r in rows.items() if label.startswith("COP"))
+    assert "Point 999" not in (re.search(r'title="dominated by ([^"]*)"', cop_row) or [None, ""])[1]

@@ -55,13 +55,12 @@ def flight(planned):
 
 
 @pytest.fixture(scope="session")
-def sweep(planned):
-    """Pareto points for SWEEP_WEIGHTS from the plan's utopia and nadir (no store), each with the
-    stage budget: non-domination is a property of converged Tchebycheff points, and the
-    interactive 40-evaluation budget stops short of convergence (on the demo preset, w = (0.2,
-    0.6, 0.2) reached U = 0.054 in 40 evaluations and 0.041 in 150)."""
-    budget = planned.preset.planning.max_evals
-    return [pipeline.pareto_point(planned, w, max_evals=budget) for w in SWEEP_WEIGHTS]
+def sweep(planned, tmp_path_factory):
+    """Pareto points for SWEEP_WEIGHTS from the plan's utopia and nadir, one after the other into a
+    store of their own, as the dashboard computes them: each point may warm-start from the ones
+    before it. Interactive budget (``planning.point_max_evals``)."""
+    with ResultStore(tmp_path_factory.mktemp("sweep") / "points.sqlite") as store:
+        return [pipeline.pareto_point(planned, w, store=store) for w in SWEEP_WEIGHTS]
 
 
 def _recomputed_F(flight, planned, z) -> np.ndarray:
@@ -193,27 +192,27 @@ def test_the_filter_measure_is_the_sis_utility(planned):
 
 
 # --------------------------------------------------------------------------------------------- Pareto sweep
-def test_sweep_points_are_feasible_and_mutually_non_dominated(planned, sweep):
-    """A dominates B when A is nowhere worse than B and somewhere better by more than ``tol``.
+def test_no_sweep_point_is_dominated_by_a_point_known_when_it_was_computed(planned, sweep):
+    """A dominates B when A is nowhere worse than B and somewhere better by more than ``tol``
+    (1 % of |F^N - F^O| per objective: smaller gains are within the optimiser's noise).
 
-    ``tol`` = 1 % of |F^N - F^O| per objective (the objectives' own scale): a point that beats
-    another only by less is within the optimiser's noise. A point that is worse anywhere, however
-    little, is a trade-off and never dominates: F_Pi and F_Theta move together on this front, and
-    counting "worse by under 1 %" as "not worse" flagged converged trade-offs (w = (0.6, 0.2, 0.2)
-    against (0.45, 0.45, 0.1): 0.9 % worse in F_Theta, better in F_Pi and F_E2LOG).
+    With ρ > 0 a point that dominates B has a strictly lower utility for B's weights, and a new
+    point starts from the known point best for its own utility, keeping its best feasible iterate;
+    so no point is dominated by the plan's stages or by an earlier point. A *later* point can
+    dominate an earlier one: the optimiser is local and the problem non-convex (seen on the demo:
+    with independent starts, w = (0.45, 0.45, 0.1) dominated w = (0.2, 0.6, 0.2) at the full
+    150-evaluation budget); the dashboard marks such points as dominated.
     """
     for w, st in zip(SWEEP_WEIGHTS, sweep, strict=True):
         assert st.result.status in STATUS_OK, (w, st.result.status, st.result.message)
         assert st.weights == w
     tol = NON_DOMINATED_TOL * np.abs(planned.nadir - planned.utopia)
-    F = np.array([st.F for st in sweep])
-    for a in range(len(sweep)):
-        for b in range(len(sweep)):
-            if a != b:
-                dominates = np.all(F[a] <= F[b]) and np.any(F[a] < F[b] - tol)
-                assert not dominates, (
-                    f"w={SWEEP_WEIGHTS[a]} (F={F[a]}) dominates w={SWEEP_WEIGHTS[b]} (F={F[b]}) beyond {tol}"
-                )
+    known = [(name, st.F) for name, st in planned.stages.items() if st.result.ok]
+    for w, st in zip(SWEEP_WEIGHTS, sweep, strict=True):
+        for name, F_a in known:
+            dominates = np.all(F_a <= st.F) and np.any(F_a < st.F - tol)
+            assert not dominates, f"{name} (F={F_a}) dominates w={w} (F={st.F}) beyond {tol}"
+        known.append((f"w={w}", st.F))
 
 
 def test_sweep_weights_move_the_point_the_right_way(planned, sweep):

@@ -164,6 +164,10 @@ def test_pareto_figure_customdata_axes_and_references() -> None:
     assert list(fig.data[2].customdata) == [12]
     assert fig.data[2].marker.color in plots.POINT_PALETTE
     assert all(s in cop.hovertext[0] for s in ("F_Π = 1", "F_Θ = 2", "F_E2LOG = -3"))
+    # COP (1, 2, -3) dominates every other point: those are drawn open and name it
+    assert list(cop.marker.symbol) == ["circle", "circle-open"]
+    assert "dominated" not in cop.hovertext[0] and "dominated by COP" in cop.hovertext[1]
+    assert list(fig.data[0].marker.symbol) == ["circle-open"] and list(fig.data[2].marker.symbol) == ["circle-open"]
     assert fig.data[3].marker.symbol == "star" and fig.data[4].marker.symbol == "x"
     assert (fig.data[3].x[0], fig.data[3].y[0]) == (1.0, -4.0)
     assert fig.layout.xaxis.title.text.startswith("F_Θ")

@@ -205,3 +205,37 @@ def test_validate_rho_names_the_field_and_the_range(rho):
 def test_validate_rho_accepts_the_steuer_choo_range(rho):
     assert tch.validate_rho(rho) == rho
     assert tch.RHO_RANGE == (1e-4, 1e-2)
+
+
+# ------------------------------------------------------------------------------------------ dominance
+def test_dominators_by_hand():
+    F = np.array(
+        [
+            [1.0, 2.0, -3.0],  # 0: dominates 2 and 3
+            [0.5, 3.0, -3.0],  # 1: a trade-off with 0
+            [2.0, 2.5, -2.0],  # 2: dominated by 0 (and not by 1: F_Theta 3.0 > 2.5)
+            [1.0, 2.0, -3.0],  # 3: equal to 0: neither dominates the other
+            [np.nan, 0.0, -9.0],  # 4: diverged: out of the comparison
+        ]
+    )
+    assert tch.dominators(F) == [[], [], [0, 3], [], []]
+    assert tch.dominators(np.empty((0, 3))) == []
+
+
+def test_a_dominated_point_has_a_higher_augmented_utility_for_every_weight():
+    """The reason the dashboard can trust the warm start: with rho > 0, dominance implies a strictly
+    larger Tchebycheff utility for any weights, normalised or not."""
+    rng = np.random.default_rng(3)
+    F = rng.uniform(0.0, 1.0, size=(60, 3))
+    doms = tch.dominators(F)
+    assert sum(map(len, doms)) > 0
+    utopia, nadir = np.zeros(3), np.ones(3)
+    for _ in range(20):
+        w = rng.dirichlet(np.ones(3))
+        rho, norm = rng.uniform(1e-4, 1e-2), bool(rng.integers(2))
+        U = [tch.tchebycheff(f, utopia, nadir, w, rho, norm) for f in F]
+        for b, ds in enumerate(doms):
+            assert all(U[a] < U[b] for a in ds)
+            # brute force of the definition
+            brute = [a for a in range(len(F)) if np.all(F[a] <= F[b]) and np.any(F[a] < F[b])]
+            assert ds == brute

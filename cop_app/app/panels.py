@@ -19,6 +19,7 @@ import numpy as np
 import viser
 
 from cop_app import plots
+from cop_app import tchebycheff as tch
 from cop_app.app.controller import Studio
 from cop_app.app.scene import SceneView, lambda_scale
 from cop_app.app.state import RHO_LOG10_RANGE, AppState
@@ -398,7 +399,9 @@ def points_html(s: AppState) -> str:
         f"<th>{h}</th>" for h in ("", "trajectory", "w_Π/w_Θ/w_E2LOG", "ρ", "F_Π", "F_Θ", "F_E2LOG", "filter")
     )
     body = []
-    for r in rows:
+    usable = [i for i, r in enumerate(rows) if r["status"] in OK_STATUSES]
+    doms = dict(zip(usable, tch.dominators([rows[i]["F"] for i in usable]), strict=True))
+    for i, r in enumerate(rows):
         w = "–" if r["weights"] is None else "/".join(f"{v:.2f}" for v in r["weights"])
         rho = "–" if r["rho"] is None else _short(r["rho"])
         filt = "–" if r["accepted"] is None else ("✓" if r["accepted"] else "✗")
@@ -409,6 +412,9 @@ def points_html(s: AppState) -> str:
             if r["status"] in OK_STATUSES
             else f' <span title="{html.escape(r["status"])}">⚠ {html.escape(r["status"])}</span>'
         )
+        if doms.get(i):
+            by = ", ".join(rows[usable[a]]["label"] for a in doms[i])
+            warn += f' <span class="dom" title="dominated by {html.escape(by)}">⊘</span>'
         colour = plots.kind_color(r["name"])
         tds = (
             f"<td>{'▶' if selected else ''}</td>"
@@ -426,7 +432,8 @@ def populate_points_panel(server: viser.ViserServer, state: AppState, studio: St
     with server.gui.add_folder("Computed points"):
         server.gui.add_markdown(
             "Select one with **Trajectory** (top); compare several under *View → Trajectories*. "
-            "Filter ✓: U_SIS and F_E2LOG both below INIT's."
+            "Filter ✓: U_SIS and F_E2LOG both below INIT's. ⊘: dominated by another point in all three "
+            "objectives (hover for which; the optimiser is local, so a later point can beat an earlier one)."
         )
         table = server.gui.add_html("")
 
