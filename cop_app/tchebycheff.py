@@ -9,7 +9,8 @@ weights on the simplex and :math:`\rho \in [10^{-4}, 10^{-2}]`. The paper's augm
 normalised (:math:`c_j = 1`, ``normalised=False``). COP Studio's default is ``normalised=True``,
 :math:`c_j = 1 / |F_j^N - F_j^O|`: in raw units F_Θ (~1e4-1e5 (rev/s)^2 s) and F_E2LOG (~1e3) make
 the ρ-sum larger than the max term even at ρ = 1e-4, and the weights stop mattering (measured on the
-demo preset: the SIS point, w_E2LOG = 0, was driven to F_E2LOG = -4896 and a 180 mm tracking error).
+demo preset: the SIS run, w_E2LOG = 0, stayed at a_INIT with a 33 mm median tracking error, against
+5.4 mm with the normalised sum; README, deviation 4).
 
 Gradient solvers use the equivalent smooth epigraph form (brief Sec. 6):
 
