@@ -211,6 +211,11 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
         assert e2_pos[2] == pytest.approx(0.0, abs=1e-6)
         view.pareto_callbacks["sis"]()
         wait_for(lambda: studio.state.selected == "sis", 10, "selection by a click on the SIS sphere")
+        # a point worse than COP in every objective is drawn as a wireframe; COP stays solid
+        view.draw_pareto(
+            problem, {**points, "point-999": points["cop"] + 1.0}, plan.utopia, plan.nadir, None, studio.select
+        )
+        assert view.pareto["point-999"].wireframe and not view.pareto["cop"].wireframe
     finally:
         server.stop()
 

@@ -24,6 +24,7 @@ import time
 import numpy as np
 import viser
 
+from cop_app import tchebycheff as tch
 from cop_app.config import data_dir
 from cop_app.plots import kind_color
 
@@ -213,7 +214,8 @@ class SceneView:
         """A clickable 3-D Pareto scatter beside the admissible box: a sphere per computed point.
 
         Axes are the objectives normalised by utopia (0) and nadir (1): (F - F^O) / (F^N - F^O) for
-        F_Pi (x), F_Theta (y), F_E2LOG (z), drawn in a PARETO_SIZE cube. Clicking a sphere calls
+        F_Pi (x), F_Theta (y), F_E2LOG (z), drawn in a PARETO_SIZE cube; a point dominated by another
+        one is a wireframe sphere. Clicking a sphere calls
         ``on_select(name)`` (the plotly scatter of the plots window cannot report clicks in viser).
         """
         if utopia is None or nadir is None or not points:
@@ -252,6 +254,7 @@ class SceneView:
         self.pareto["_title"] = self.server.scene.add_label(
             "/pareto/title", "Pareto (utopia 0, nadir 1): click a point", position=tuple(origin + [0, 0, -0.25])
         )
+        dominated = dict(zip(points, tch.dominators(list(points.values())), strict=True))
         for name, F in points.items():
             u = np.clip((np.asarray(F) - np.asarray(utopia)) / span, -0.1, 1.5)
             radius = 0.09 if name == selected else 0.06
@@ -260,6 +263,7 @@ class SceneView:
                 radius=radius,
                 color=hex_rgb(kind_color(name)),
                 subdivisions=2,
+                wireframe=bool(dominated[name]),  # dominated by another point: hollow, as in the scatter
                 position=tuple(origin + PARETO_SIZE * u),
             )
 
