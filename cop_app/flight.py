@@ -62,6 +62,10 @@ N_CONSTRAINTS = 4
 """Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m)."""
 
 
+DEFAULT_CFLAGS = "-O3 -march=native -fno-math-errno"
+"""C compiler flags of the generated code (``$COP_STUDIO_CFLAGS`` overrides them)."""
+
+
 def cache_dir() -> Path:
     """Compiled-library cache: ``$COP_STUDIO_CACHE`` or the user cache directory."""
     env = os.environ.get("COP_STUDIO_CACHE")
@@ -131,7 +135,7 @@ class FlightStructure:
             "constraints": [p.planning.rotor_margin, p.planning.constraint_sharpness],
             "flights": p.evaluation.flights,
             "functions": list(CompiledFlight._names),
-            "cflags": os.environ.get("COP_STUDIO_CFLAGS", "default-2"),
+            "cflags": os.environ.get("COP_STUDIO_CFLAGS", DEFAULT_CFLAGS),
             "source": _numerics_source_hash(),
         }
         return hashlib.sha256(json.dumps(graph, sort_keys=True).encode()).hexdigest()[:16]
@@ -463,9 +467,10 @@ def _compile_one(fn: ca.Function, key: str, directory: Path) -> Path:
         cg.add(fn)
         cg.generate(tmp + os.sep)
         cc = os.environ.get("CC", "cc")
-        # -O3 pays off on the reverse sweeps (jac_sens: 36 -> 24 ms on the paper preset); elsewhere -O2
-        default = "-O3 -march=native" if fn.name().startswith("jac") else "-O2 -march=native"
-        flags = os.environ.get("COP_STUDIO_CFLAGS", default).split()
+        # -O3 everywhere (paper preset, one bench run each: F_Pi/F_Theta gradients 21.2 ms at -O2,
+        # 16.4 ms at -O3; 30 perturbed flights 22.3 and 20.7 ms). -fno-math-errno only lets sqrt
+        # compile to one instruction: no value changes (unlike -ffast-math, which would)
+        flags = os.environ.get("COP_STUDIO_CFLAGS", DEFAULT_CFLAGS).split()
         out = Path(tmp) / lib.name
         cmd = [cc, *flags, "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / name), "-lm"]
         subprocess.run(cmd, check=True, capture_output=True, timeout=1800)

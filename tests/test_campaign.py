@@ -8,7 +8,7 @@ tests/test_campaign.py``) after a deliberate change of the numerics (and bump ``
 Golden tolerances: objective values, utopia and nadir rtol 1e-6; tracking medians rtol 1e-6; estimation
 medians rtol 1e-5 (the EKF is a long nonlinear recursion). Measured margin: the same campaign with the
 generated C rebuilt at ``COP_STUDIO_CFLAGS=-O0`` (no FMA, no ``-march=native``) differs from the golden
-``-O2 -march=native`` numbers by at most 4e-14 (F), 2e-13 (tracking) and 2e-14 (estimation), relative;
+default-flag (then ``-O2 -march=native``) numbers by at most 4e-14 (F), 2e-13 (tracking) and 2e-14 (estimation), relative;
 a change of the model, the optimiser, the seeds or the evaluation moves them by far more. Same-machine
 reruns (other processes, a Dask worker) are compared at rtol 1e-10.
 """

@@ -394,7 +394,7 @@ def test_garbage_cached_library_is_rebuilt(demo_flight, demo_preset, tmp_path, m
     start, target = _ends(demo_preset)
     p_c = demo_preset.vehicle.p_nominal
     for a, b in zip(rebuilt.objectives(z, start, target), demo_flight.objectives(z, start, target), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)  # -O0 vs -O2 -march=native (FMA)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)  # -O0 vs the default -O3 -march=native (FMA)
     np.testing.assert_allclose(
         rebuilt.flight(z, start, target, p_c)["Z"], demo_flight.flight(z, start, target, p_c)["Z"], atol=1e-12
     )
