@@ -21,14 +21,28 @@ import numpy as np
 from cop_app import __version__
 
 
-def _median_time(fn, repeats: int) -> float:
+def _times(fn, repeats: int) -> list[float]:
     fn()  # warm-up
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
+
+
+def _median_time(fn, repeats: int) -> float:
+    return statistics.median(_times(fn, repeats))
+
+
+def _spread(times: list[float]) -> dict:
+    """Median, 10th and 90th percentile (s) and the count, for the report's note and JSON."""
+    q = statistics.quantiles(times, n=10)
+    return {"median": statistics.median(times), "p10": q[0], "p90": q[-1], "repeats": len(times)}
+
+
+def _spread_note(sp: dict) -> str:
+    return f"p10-p90 {_fmt(sp['p10'])} - {_fmt(sp['p90'])} over {sp['repeats']} calls"
 
 
 class _Report:
@@ -98,23 +112,52 @@ def run_benchmarks(
     s = flight.structure
     print(f"  decision vector: {s.layout.size} way-point entries + 3 end offset = {s.n_dec}")
 
-    t_obj = _median_time(lambda: flight.objectives(z, start, target), 20)
-    rep.add("one flight with F_Pi, F_Theta, F_E2LOG and constraints", t_obj, 3e-3)
+    # the fast core is timed over many calls (about 1 s each): on a shared VM single calls drift by
+    # tens of per cent for a few hundred ms at a time; the median and the p10-p90 band are reported
     fns = flight._fns
-    t_sens = _median_time(lambda: fns["jac_sens"](z, start, target), 5)
-    rep.add(f"F_Pi, F_Theta and their exact gradients in {s.n_dec} variables", t_sens, 20e-3)
-    t_plain = _median_time(lambda: fns["jac_plain"](z, start, target), 5)
-    rep.add(
-        "F_E2LOG (+ rotor and end constraints) and exact gradients",
-        t_plain,
-        50e-3,
-        note=f"eta = {problem.metrics.e2log_order}, {s.n_windows} windows",
-    )
-    t_jac = _median_time(lambda: flight.jacobian(z, start, target), 5)
-    rep.add("full Jacobian of (F, g): what one optimiser iterate costs", t_jac)
-    levels = problem.evaluation.levels
-    t_mc = _median_time(lambda: evaluation.tracking(problem, z, target, levels[0]), 5)
-    rep.add(f"{problem.evaluation.flights} perturbed flights (tracking Monte Carlo, one level)", t_mc, 30e-3)
+    core = [
+        (
+            "one flight with F_Pi, F_Theta, F_E2LOG and constraints",
+            lambda: flight.objectives(z, start, target),
+            3e-3,
+            200,
+            "",
+        ),
+        (
+            f"F_Pi, F_Theta and their exact gradients in {s.n_dec} variables",
+            lambda: fns["jac_sens"](z, start, target),
+            20e-3,
+            50,
+            "",
+        ),
+        (
+            "F_E2LOG (+ rotor and end constraints) and exact gradients",
+            lambda: fns["jac_plain"](z, start, target),
+            50e-3,
+            50,
+            f"eta = {problem.metrics.e2log_order}, {s.n_windows} windows; ",
+        ),
+        (
+            "full Jacobian of (F, g): what one optimiser iterate costs",
+            lambda: flight.jacobian(z, start, target),
+            None,
+            30,
+            "",
+        ),
+        (
+            f"{problem.evaluation.flights} perturbed flights (tracking Monte Carlo, one level)",
+            lambda: evaluation.tracking(problem, z, target, problem.evaluation.levels[0]),
+            30e-3,
+            40,
+            "",
+        ),
+    ]
+    medians = []
+    for name, fn, target_s, repeats, note in core:
+        sp = _spread(_times(fn, repeats))
+        rep.add(name, sp["median"], target_s, note=note + _spread_note(sp), spread=sp)
+        medians.append(sp["median"])
+    t_obj = medians[0]
 
     curve = s.curve(z, start, target)
     t_scipy = _median_time(

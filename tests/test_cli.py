@@ -256,3 +256,22 @@ def test_export_of_an_unstored_point_is_a_one_line_error(first_plan, cli_store, 
     code, out, err = _run(capsys, "export", "--preset", "demo", "--store", str(cli_store), "--kind", "point-999999")
     line = _error_line(err)
     assert code == 2 and "--kind" in line and "999999" in line
+
+
+def test_bench_quick_writes_json_with_the_core_figures_and_their_spread(capsys, tmp_path):
+    """``cop-app bench --quick --json`` on the demo: every core row has a median inside its p10-p90
+    band, and the compiled flight beats the SciPy flight it is compared with in the same run."""
+    import json
+
+    out_json = tmp_path / "bench.json"
+    code, out, _ = _run(capsys, "bench", "--preset", "demo", "--quick", "--json", str(out_json))
+    assert code == 0
+    rows = {r["name"]: r for r in json.loads(out_json.read_text())["results"]}
+    core = [r for r in rows.values() if "spread" in r]
+    assert len(core) == 5
+    for r in core:
+        sp = r["spread"]
+        assert sp["p10"] <= r["seconds"] <= sp["p90"] and sp["repeats"] >= 30, r
+    speedup = next(r for n, r in rows.items() if n.startswith("speed-up"))
+    assert speedup["ratio"] > 1.0
+    assert "F_Pi, F_Theta and their exact gradients" in out
