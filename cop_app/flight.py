@@ -316,13 +316,13 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     cp_pieces = ca.reshape(cps, (d + 1) * 4, n)
     refs_all = _reference_function(s).map(n)(cp_pieces)  # (30, N): stage references of every step
     cp_last = cp_pieces[:, n - 1]
+    ref_T = _final_reference(s, cp_last)  # the reference at t = T
     z0 = ca.vertcat(start[0:3], ca.DM.zeros(3, 1), ca.cos(start[3] / 2), 0, 0, ca.sin(start[3] / 2), ca.DM.zeros(6, 1))
 
     def nominal_flight():
         fold = sens_step.mapaccum("sens_fold", N, 2)  # both z and S are accumulators
         Z, Sa, U, TH = fold(z0, ca.DM.zeros(NZ * NP, 1), refs_all)
         zN, SN = Z[:, N - 1], Sa[:, N - 1]
-        ref_T = _final_reference(s, cp_last)
         # controller output and Theta at the final sample t = T
         zs, Ss, rs = ca.MX.sym("zs", NZ), ca.MX.sym("Ss", NZ * NP), ca.MX.sym("rs", NREF)
         uT_sym, _ = lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)
@@ -403,7 +403,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         [lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)[0]],
     )
     Zq_all = ca.horzcat(z0, Zq)
-    Uq_all = ca.horzcat(Uq, uT_plain(Zq[:, N - 1], _final_reference(s, cp_last)))
+    Uq_all = ca.horzcat(Uq, uT_plain(Zq[:, N - 1], ref_T))
     F_e2log_q, _, g_q = path_terms(Zq_all, Uq_all)
     plain_out = ca.vertcat(F_e2log_q, g_q)
     plain_part = ca.Function("plain_part", ins, [plain_out])
@@ -435,7 +435,6 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     )
     M = preset.evaluation.flights
     P_plant = ca.MX.sym("P", NP, M)
-    ref_T = _final_reference(s, cp_last)
     batch = single.map("perturbed_map", "serial", M, [0, 1, 2], [])(refs_all, z0, ref_T, P_plant)
     fns["perturbed"] = ca.Function("perturbed", [dec, start, target, P_plant], batch)
     Zf, Uf, Ef = plain_fold(z0, refs_all, ca.repmat(p_plant, 1, N))
