@@ -425,24 +425,21 @@ def pareto_figure(
         if a not in _OBJECTIVE_INDEX:
             raise ValueError(f"axes: unknown objective {a!r}, allowed {sorted(_OBJECTIVE_INDEX)}")
     ix, iy = _OBJECTIVE_INDEX[axes[0]], _OBJECTIVE_INDEX[axes[1]]
-    groups: dict[str, list[Mapping]] = {}
-    for p in points:
+    groups: dict[str, list[int]] = {}  # kind -> indices into points
+    for i, p in enumerate(points):
         F = np.asarray(p["F"], dtype=float)
         if F.shape != (3,):
             raise ValueError(f"point {p.get('label', '?')!r}: F must have shape (3,), got {F.shape}")
-        groups.setdefault(str(p["kind"]), []).append(p)
+        groups.setdefault(str(p["kind"]), []).append(i)
 
     fig = go.Figure()
     # dominated points (by any other point shown, in all three objectives) are drawn hollow
-    dominated_by = {
-        id(p): [str(points[a]["label"]) for a in doms]
-        for p, doms in zip(points, tch.dominators([p["F"] for p in points]), strict=True)
-    }
+    dominators = tch.dominators([p["F"] for p in points])
     for kind in sort_kinds(list(groups)):
-        pts = groups[kind]
+        pts = [points[i] for i in groups[kind]]
+        doms = [[str(points[a]["label"]) for a in dominators[i]] for i in groups[kind]]
         Fs = np.array([np.asarray(p["F"], dtype=float) for p in pts])
         name = kind_label(kind) if kind in KIND_LABELS or len(pts) != 1 else str(pts[0]["label"])
-        doms = [dominated_by[id(p)] for p in pts]
         hover = [_objective_hover(str(p["label"]), F) for p, F in zip(pts, Fs, strict=True)]
         hover = [
             h + (f"<br><i>dominated by {html.escape(', '.join(d))}</i>" if d else "")
