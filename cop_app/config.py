@@ -171,6 +171,45 @@ class TrajectorySetup:
 
 
 @dataclass(frozen=True)
+class EnvelopeLimits:
+    """Flight envelope: limits on the nominal closed-loop flight *and* its reference, at every
+    integration sample (a documented deviation: the paper constrains only the rotor speeds).
+
+    Each limit is a constraint of every optimisation (a Kreisselmeier-Steinhauser aggregate with
+    an exact gradient, like the rotor limits); ``null`` (omitted from TOML: write the preset
+    ``paper-literal``) or ``false`` switches it off. Defaults follow mav_trajectory_generation's
+    feasibility-check defaults for a MAV of this class (v_max 3.5 m/s, mass-normalised thrust in
+    [0.5 g, 1.5 g], roll/pitch and yaw rates pi/2 rad/s) and PX4's default maximum tilt
+    (MPC_TILTMAX_AIR, 45 deg); the tracking-error bound is a choice of this tool.
+    """
+
+    flight_in_box: bool = _f(
+        True, doc="keep the flight's and the reference's x, y, z inside box_position_low/high (false: off)"
+    )
+    tracking_error_max_m: float | None = _f(
+        0.15, 1e-3, 100.0, "m", "max_t ||r(t) - r_d(t)|| of the nominal flight (null: off)"
+    )
+    speed_max_m_s: float | None = _f(3.5, 0.05, 100.0, "m/s", "speed of flight and reference (null: off)")
+    acceleration_max_m_s2: float | None = _f(
+        4.905, 0.05, 200.0, "m/s^2", "||acceleration|| of flight and reference; 0.5 g keeps thrust in [0.5 g, 1.5 g]"
+    )
+    tilt_max_deg: float | None = _f(45.0, 1.0, 89.0, "deg", "angle between body z and world z (null: off)")
+    body_rate_xy_max_rad_s: float | None = _f(
+        math.pi / 2, 0.01, 100.0, "rad/s", "roll/pitch rate of flight and reference (flatness) (null: off)"
+    )
+    yaw_rate_max_rad_s: float | None = _f(math.pi / 2, 0.01, 100.0, "rad/s", "yaw rate of flight and reference")
+
+    @property
+    def active(self) -> dict[str, float | bool]:
+        """The limits that are on, by key."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if getattr(self, f.name) is not None and getattr(self, f.name) is not False
+        }
+
+
+@dataclass(frozen=True)
 class IntegratorConfig:
     """Fixed-step RK4 for the closed loop and its sensitivities."""
 
@@ -255,6 +294,7 @@ class Preset:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     controller: ControllerGains = field(default_factory=ControllerGains)
     trajectory: TrajectorySetup = field(default_factory=TrajectorySetup)
+    envelope: EnvelopeLimits = field(default_factory=EnvelopeLimits)
     integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
     metrics: MetricOptions = field(default_factory=MetricOptions)
     planning: PlanningOptions = field(default_factory=PlanningOptions)
@@ -294,6 +334,7 @@ _SECTIONS = {
     "vehicle": VehicleParams,
     "controller": ControllerGains,
     "trajectory": TrajectorySetup,
+    "envelope": EnvelopeLimits,
     "integrator": IntegratorConfig,
     "metrics": MetricOptions,
     "planning": PlanningOptions,
@@ -349,6 +390,9 @@ def _build_section(cls: type, values: Mapping[str, Any], prefix: str):
             kwargs[name] = value
         elif hint in (int, float):
             kwargs[name] = _check_number(key, value, f, hint is int)
+        elif typing.get_args(hint) and set(typing.get_args(hint)) <= {float, type(None)}:
+            # an optional limit: a number in range, or false (TOML has no null) to switch it off
+            kwargs[name] = None if value is False else _check_number(key, value, f, False)
         else:  # tuple of floats, possibly optional
             if not isinstance(value, list | tuple):
                 raise PresetError(f"{key}: expected a list of numbers in {describe_range(f)}, got {value!r}")
