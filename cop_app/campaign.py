@@ -288,6 +288,9 @@ _WORKER_CHANNEL = None
 
 def _init_worker(channel) -> None:
     global _WORKER_CHANNEL
+    from cop_app.lifetime import die_with_parent
+
+    die_with_parent()  # no worker outlives a killed campaign
     _WORKER_CHANNEL = channel
 
 

@@ -1,25 +1,91 @@
-"""Command-line interface: ``cop-app serve | plan | export | campaign | bench | presets``.
+"""Command-line interface: ``cop-app serve | plan | export | campaign | bench | presets | store``.
 
 Every expected failure (a malformed preset, weights off the simplex, ρ out of range, a target
-outside the box, a corrupt store) ends in a one-line ``error: ...`` naming the field and the
-allowed range, and exit status 2; never a traceback.
+outside the box, an unusable output path, a damaged store, a bad host or a busy port) ends in a
+one-line ``error: ...`` naming the field and the allowed range, and exit status 2; never a
+traceback. Every argument is checked before the result store is opened, so a refused command
+leaves no file behind; a path that is not a COP Studio store is never written, moved or created.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import multiprocessing
+import os
 import sys
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from cop_app.config import PresetError, available_presets, load_preset
+from cop_app.config import PresetError, available_presets, check_campaign_targets, load_preset
 
 KINDS = ("init", "pi", "theta", "e2log", "sis", "cop")
+SEED_RANGE = (0, 2**31 - 1)
+WORKERS_RANGE = (1, 64)
+POINT_ID_MAX = 2**63 - 1
+"""SQLite integer ids are signed 64-bit."""
+
+
+class CliError(ValueError):
+    """A command-line argument is invalid (one-line message naming the option)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``error: cop-app plan: argument --workers: ...``), exit 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _check_int(value, name: str, lo: int, hi: int) -> int:
+    if not lo <= value <= hi:
+        raise CliError(f"{name}: {value} is outside the allowed range [{lo}, {hi}]")
+    return value
+
+
+def _check_out_file(path: str | Path, name: str = "--out") -> Path:
+    """An output file we can create or replace: its folder exists and is writable, it is not a folder.
+
+    Checked before any work (a plan may take minutes); a temporary file is created and removed.
+    """
+    out = Path(path).expanduser()
+    if out.is_dir():
+        raise CliError(f"{name}: {out} is a folder; give a file name")
+    if out.exists() and not out.is_file():
+        raise CliError(f"{name}: {out} is not a regular file")
+    parent = out.parent
+    if not parent.exists():
+        raise CliError(f"{name}: the folder {parent} does not exist")
+    if not parent.is_dir():
+        raise CliError(f"{name}: {parent} is a file, not a folder")
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{out.name}.", delete=True):
+            pass
+    except OSError as exc:
+        raise CliError(f"{name}: cannot write in {parent}: {exc.strerror or exc}") from None
+    return out
+
+
+def _write_file(out: Path, data: bytes, name: str = "--out") -> None:
+    """Write ``data`` atomically (a temporary file in the same folder, then a rename)."""
+    tmp = None
+    try:
+        with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", delete=False) as f:
+            tmp = Path(f.name)
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out)
+    except OSError as exc:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        raise CliError(f"{name}: cannot write {out}: {exc.strerror or exc}") from None
 
 
 class _Progress:
@@ -43,6 +109,10 @@ class _Progress:
 
 
 def _preset_from_args(args) -> tuple:
+    if getattr(args, "seed", None) is not None:
+        _check_int(args.seed, "--seed", *SEED_RANGE)
+    if getattr(args, "workers", None) is not None:
+        _check_int(args.workers, "--workers", *(0 if args.command == "campaign" else 1, WORKERS_RANGE[1]))
     preset = load_preset(args.preset)
     if getattr(args, "seed", None) is not None:
         preset = preset.with_changes(trajectory={"target_seed": args.seed}, planning={"seed": args.seed})
@@ -52,6 +122,8 @@ def _preset_from_args(args) -> tuple:
     if getattr(args, "target", None):
         if len(args.target) not in (3, 4):
             raise PresetError("--target: expected X Y Z [YAW]")
+        if not all(math.isfinite(v) for v in args.target):
+            raise PresetError(f"--target: expected finite numbers, got {args.target}")
         target = np.array(args.target + ([0.0] if len(args.target) == 3 else []), dtype=float)
     return preset, target
 
@@ -65,9 +137,16 @@ def _store(args):
 
 
 def _executor(workers: int):
+    from cop_app.lifetime import die_with_parent
+
     if workers <= 1:
         return None
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=die_with_parent,  # no worker outlives a killed cop-app
+        initargs=(os.getpid(),),
+    )
 
 
 def _format_table(result, extra=()) -> str:
@@ -94,21 +173,20 @@ def _format_table(result, extra=()) -> str:
 
 def cmd_plan(args) -> int:
     from cop_app import pipeline
+    from cop_app.tchebycheff import validate_rho, validate_weights
 
     preset, target = _preset_from_args(args)
-    store = _store(args)
     weights = None
     if args.weights is not None:
-        from cop_app.tchebycheff import validate_rho, validate_weights
-
+        if not all(math.isfinite(w) and 0.0 <= w <= 1.0 for w in args.weights):
+            raise PresetError(f"--weights: each weight must be in [0, 1], got {args.weights}")
         weights = validate_weights(args.weights, "--weights")
         validate_rho(args.rho if args.rho is not None else preset.planning.rho, "--rho")
     elif args.rho is not None:
-        from cop_app.tchebycheff import validate_rho
-
         validate_rho(args.rho, "--rho")
         preset = preset.with_changes(planning={"rho": args.rho})
     problem = pipeline.problem_for(preset, target)
+    store = _store(args)  # every argument is valid: only now is the store opened (or created)
     print(
         f"preset {preset.name}: target {np.round(problem.trajectory.resolved_target(), 3).tolist()}, "
         f"T = {preset.trajectory.duration_s} s, {preset.trajectory.pieces} pieces, optimizer {preset.planning.optimizer}"
@@ -130,8 +208,9 @@ def cmd_plan(args) -> int:
         point = pipeline.pareto_point(result, weights, args.rho, store=store, progress=progress)
         label = f"point-{point.point_id}" if point.point_id is not None else "point"
         extra.append((label, point))
-    if result.from_store:
-        print(f"answered from the store: {', '.join(result.from_store)}")
+    answered = list(result.from_store) + [label for label, p in extra if getattr(p, "from_store", False)]
+    if answered:
+        print(f"answered from the store: {', '.join(answered)}")
     print(_format_table(result, extra))
     print(f"utopia F^O = {np.array2string(result.utopia, precision=5)}")
     print(f"nadir  F^N = {np.array2string(result.nadir, precision=5)}")
@@ -158,21 +237,26 @@ def cmd_export(args) -> int:
     lo, hi = export.RATE_RANGE_HZ
     if not lo <= args.rate <= hi:
         raise PresetError(f"--rate: {args.rate:g} is outside the allowed range [{lo:g}, {hi:g}] Hz")
-    store = _store(args)
+    kind, point_id = args.kind, None
+    if kind.startswith("point-") and kind[6:].isdigit():
+        point_id = int(kind[6:])
+        if not 1 <= point_id <= POINT_ID_MAX:
+            raise PresetError(f"--kind: point id {kind[6:16]}... is outside [1, {POINT_ID_MAX}]")
+        if args.no_store:
+            raise PresetError("--kind point-ID needs the store (drop --no-store)")
+    elif kind not in KINDS:
+        raise PresetError(f"--kind: {kind[:40]!r} is not allowed; expected one of {', '.join(KINDS)} or point-ID")
+    out = _check_out_file(args.out) if args.out else None
     problem = pipeline.problem_for(preset, target)
-    kind = args.kind
-    if kind in KINDS:
+    store = _store(args)
+    if point_id is None:
         result = pipeline.plan(problem, store=store, progress=_Progress())
         stage = result.stages[kind]
-    elif kind.startswith("point-") and kind[6:].isdigit():
-        if store is None:
-            raise PresetError("--kind point-ID needs the store (drop --no-store)")
-        payload = store.get_point(int(kind[6:]))
-        if payload is None:
-            raise PresetError(f"--kind: no stored point {kind[6:]}")
-        stage = pipeline.StageResult.from_payload(payload, point_id=int(kind[6:]))
     else:
-        raise PresetError(f"--kind: {kind!r} is not allowed; expected one of {', '.join(KINDS)} or point-ID")
+        payload = store.get_point(point_id)
+        if payload is None:
+            raise PresetError(f"--kind: no stored point {point_id}")
+        stage = pipeline.StageResult.from_payload(payload, point_id=point_id)
     name, data = export.export_trajectory(
         problem,
         stage.z,
@@ -182,17 +266,29 @@ def cmd_export(args) -> int:
         rate_hz=args.rate,
         label=kind,
     )
-    out = Path(args.out) if args.out else Path(name)
-    out.write_bytes(data)
+    out = out if out is not None else _check_out_file(name)
+    _write_file(out, data)
     print(f"wrote {out} ({len(data)} bytes, {args.format})")
     return 0
 
 
 def cmd_serve(args) -> int:
-    from cop_app.app.server import serve
+    from cop_app.app.server import check_bind, serve
+    from cop_app.store import check_store_path, default_store_path
 
+    _check_int(args.workers, "--workers", *WORKERS_RANGE)
     load_preset(args.preset)  # validate before starting anything
-    serve(preset=args.preset, host=args.host, port=args.port, workers=args.workers, store=args.store)
+    check_store_path(Path(args.store).expanduser() if args.store else default_store_path())
+    check_bind(args.host, args.port, port_auto=args.port_auto)  # fails fast: no worker is started
+    serve(
+        preset=args.preset,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        store=args.store,
+        token=args.token,
+        port_auto=args.port_auto,
+    )
     return 0
 
 
@@ -200,12 +296,20 @@ def cmd_campaign(args) -> int:
     from cop_app.campaign import run_campaign_cli
 
     preset, _ = _preset_from_args(args)
+    targets = check_campaign_targets(args.targets, "--targets")
+    out = Path(args.out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out: {out} is a file; the campaign writes a folder (report.html, results.json, ...)")
+    if not out.exists() and out.parent.exists() and not os.access(out.parent, os.W_OK | os.X_OK):
+        raise CliError(f"--out: cannot create {out}: {out.parent} is not writable")
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise CliError(f"--out: {out} is not writable")
     return run_campaign_cli(
         preset,
-        args.targets,
+        targets,
         args.workers,
         args.scheduler,
-        Path(args.out),
+        out,
         _store(args),
         args.seed if args.seed is not None else 0,
     )
@@ -217,6 +321,34 @@ def cmd_bench(args) -> int:
     return run_benchmarks(preset=args.preset, json_path=args.json, quick=args.quick, build=args.build)
 
 
+def cmd_store(args) -> int:
+    from cop_app.store import check_store, default_store_path, export_store, repair_store
+
+    path = Path(args.store).expanduser() if args.store else default_store_path()
+    if args.action == "export":
+        if not args.out:
+            raise CliError("--out: store export needs an output file (JSON)")
+        report = export_store(path, _check_out_file(args.out))
+    elif args.action == "repair":
+        report = repair_store(path)
+    else:
+        report = check_store(path)
+    rows = ", ".join(f"{n} {t}" for t, n in report["rows"].items())
+    print(
+        f"{report['path']}: {'ok' if report['ok'] else 'DAMAGED'} (integrity: {report['integrity']}); readable: {rows}"
+    )
+    for table, problems in report["damaged"].items():
+        for text in problems:
+            print(f"  damaged {table}: {text}")
+    if args.action == "repair":
+        print(f"repaired: the readable rows are in {report['path']}; the damaged file is now {report['moved_to']}")
+        return 0
+    if args.action == "export":
+        print(f"exported the readable rows to {report['out']}")
+        return 0
+    return 0 if report["ok"] else 1
+
+
 def cmd_presets(args) -> int:
     for name in available_presets():
         p = load_preset(name)
@@ -225,9 +357,9 @@ def cmd_presets(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cop-app", description=__doc__.splitlines()[0])
+    ap = _Parser(prog="cop-app", description=__doc__.splitlines()[0])
     ap.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
-    sub = ap.add_subparsers(dest="command", required=True)
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def common(p, store=True):
         p.add_argument("--preset", default="demo", help="preset name in presets/ or a TOML path (default: demo)")
@@ -240,7 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="the dashboard in the browser")
     p.add_argument("--preset", default="demo")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1, loopback only)")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--port", type=int, default=8080, help="TCP port in [1, 65535] (default 8080); refused if in use")
+    p.add_argument("--port-auto", action="store_true", help="if --port is in use, take the next free port")
+    p.add_argument(
+        "--token", action="store_true", help="require a random per-run token, printed in the URL (shared machines)"
+    )
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--store")
     p.set_defaults(func=cmd_serve)
@@ -266,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("campaign", help="the paper's evaluation campaign with an HTML report")
     common(p)
-    p.add_argument("--targets", type=int, default=20)
+    p.add_argument("--targets", type=int, default=20, help="number of seeded targets (paper: 20; at most 1000)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT (default: local processes)")
     p.add_argument("--optimizer", choices=("gradient", "cobyla"))
@@ -279,6 +415,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="skip the whole-pipeline benchmarks")
     p.add_argument("--build", action="store_true", help="also time a first build in a fresh cache")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("store", help="check, repair or export a result store")
+    p.add_argument("action", choices=("check", "repair", "export"))
+    p.add_argument("store", nargs="?", help="store path (default: $COP_STUDIO_STORE or the user data dir)")
+    p.add_argument("--out", help="export: the JSON file to write")
+    p.set_defaults(func=cmd_store)
 
     p = sub.add_parser("presets", help="list the shipped presets")
     p.set_defaults(func=cmd_presets)
@@ -294,8 +436,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (PresetError, StoreError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (PresetError, StoreError, ValueError, OSError) as exc:
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"error: {text}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted: finished stages are in the store", file=sys.stderr)

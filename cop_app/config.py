@@ -357,13 +357,21 @@ def describe_range(f: dataclasses.Field) -> str:
 
 def _check_number(key: str, value: Any, f: dataclasses.Field, integer: bool) -> float | int:
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise PresetError(f"{key}: expected a number in {describe_range(f)}, got {value!r}")
+        raise PresetError(f"{key}: expected a number in {describe_range(f)}, got {_short(value)}")
+    if isinstance(value, int) and abs(value) > 2**63:  # beyond float range checks (and int64)
+        raise PresetError(f"{key}: {_short(value)} is outside the allowed range {describe_range(f)}")
     if integer and not float(value).is_integer():
-        raise PresetError(f"{key}: expected an integer in {describe_range(f)}, got {value!r}")
+        raise PresetError(f"{key}: expected an integer in {describe_range(f)}, got {_short(value)}")
     lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
     if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise PresetError(f"{key}: {value!r} is outside the allowed range {describe_range(f)}")
+        raise PresetError(f"{key}: {_short(value)} is outside the allowed range {describe_range(f)}")
     return int(value) if integer else float(value)
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a 400-digit integer stays a one-line message)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 3]}... ({len(text)} characters)"
 
 
 def _build_section(cls: type, values: Mapping[str, Any], prefix: str):
@@ -425,8 +433,66 @@ def preset_from_dict(data: Mapping[str, Any]) -> Preset:
     return preset
 
 
+MAX_STEPS = 20_000
+"""Work budget: RK4 steps of one flight, T / dt (the paper's setup: 2000)."""
+MAX_PLAN_STEPS = 1_000_000_000
+"""Work budget: integration steps of one plan, T/dt x (5 x planning.max_evals + planning.precondition_max_evals)
+(paper: 2.1e6); every evaluation integrates the flight with its sensitivities."""
+MAX_MONTE_CARLO_STEPS = 10_000_000
+"""Work budget: steps of the Monte-Carlo evaluation of one trajectory, evaluation.flights x levels x T/dt
+(paper: 1.2e5)."""
+MAX_EKF_STEPS = 5_000_000
+"""Work budget: filter steps of the EKF evaluation of one trajectory, estimation.runs x T x rate_hz
+(paper: 2e4)."""
+MAX_CAMPAIGN_TARGETS = 1000
+"""Work budget: targets of one campaign (paper: 20); each target is a whole plan and its evaluation."""
+
+
+def check_work_budget(p: Preset) -> None:
+    """Refuse a preset whose work exceeds the budget above, from its numbers alone (nothing is allocated).
+
+    Raises:
+        PresetError: naming the product, the keys it comes from, and the limit.
+    """
+    t, pl = p.trajectory, p.planning
+    steps = t.duration_s / p.integrator.dt_s
+    if steps > MAX_STEPS:
+        raise PresetError(
+            f"work budget: T/dt = trajectory.duration_s {t.duration_s:g} s / integrator.dt_s {p.integrator.dt_s:g} s "
+            f"= {steps:.0f} steps per flight exceeds {MAX_STEPS}; use a larger dt or a shorter duration"
+        )
+    plan_steps = steps * (5 * pl.max_evals + pl.precondition_max_evals)
+    if plan_steps > MAX_PLAN_STEPS:
+        raise PresetError(
+            f"work budget: T/dt x (5 x planning.max_evals + planning.precondition_max_evals) = {plan_steps:.3g} "
+            f"integration steps per plan exceeds {MAX_PLAN_STEPS:.3g}; lower planning.max_evals"
+        )
+    mc = p.evaluation.flights * len(p.evaluation.levels) * steps
+    if mc > MAX_MONTE_CARLO_STEPS:
+        raise PresetError(
+            f"work budget: evaluation.flights {p.evaluation.flights} x {len(p.evaluation.levels)} evaluation.levels "
+            f"x {steps:.0f} steps = {mc:.3g} Monte-Carlo steps exceeds {MAX_MONTE_CARLO_STEPS:.3g}; "
+            "lower evaluation.flights"
+        )
+    ekf = p.estimation.runs * t.duration_s * p.estimation.rate_hz
+    if ekf > MAX_EKF_STEPS:
+        raise PresetError(
+            f"work budget: estimation.runs {p.estimation.runs} x trajectory.duration_s {t.duration_s:g} s x "
+            f"estimation.rate_hz {p.estimation.rate_hz:g} = {ekf:.3g} EKF steps exceeds {MAX_EKF_STEPS:.3g}; "
+            "lower estimation.runs or estimation.rate_hz"
+        )
+
+
+def check_campaign_targets(n: Any, name: str = "--targets") -> int:
+    """A campaign's number of targets: an integer in [1, MAX_CAMPAIGN_TARGETS], else :class:`PresetError`."""
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= MAX_CAMPAIGN_TARGETS:
+        raise PresetError(f"{name}: expected an integer in [1, {MAX_CAMPAIGN_TARGETS}] (work budget), got {_short(n)}")
+    return int(n)
+
+
 def _check_consistency(p: Preset) -> None:
     t, v = p.trajectory, p.vehicle
+    check_work_budget(p)
     steps = t.duration_s / p.integrator.dt_s
     if abs(steps - round(steps)) > 1e-6:
         raise PresetError(f"integrator.dt_s: {p.integrator.dt_s} must divide trajectory.duration_s = {t.duration_s}")
@@ -466,6 +532,10 @@ def available_presets() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
 
 
+MAX_PRESET_BYTES = 1_000_000
+"""A preset file is a few kB; anything above this is refused unread."""
+
+
 def load_preset(name_or_path: str | Path) -> Preset:
     """Load a preset by name (``presets/NAME.toml``) or path, with strict validation."""
     path = Path(name_or_path)
@@ -474,8 +544,24 @@ def load_preset(name_or_path: str | Path) -> Preset:
     if not path.is_file():
         raise PresetError(f"preset: no preset '{name_or_path}'; available: {', '.join(available_presets())}")
     try:
-        data = tomllib.loads(path.read_text())
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise PresetError(f"preset {path}: cannot read it: {exc.strerror or exc}") from None
+    if len(raw) > MAX_PRESET_BYTES:
+        raise PresetError(f"preset {path}: {len(raw)} bytes; a preset file has at most {MAX_PRESET_BYTES}")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise PresetError(f"preset {path}: not a text (UTF-8) file: {exc.reason} at byte {exc.start}") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise PresetError(f"preset {path.name}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise PresetError(f"preset {path.name}: not valid TOML: nested too deeply") from None
+    if not data:
+        raise PresetError(
+            f"preset {path}: the file holds no settings; copy one of presets/ ({', '.join(available_presets())})"
+        )
     data.setdefault("name", path.stem)
     return preset_from_dict(data)

@@ -60,6 +60,8 @@ class StageResult:
     rho: float | None = None
     accepted: bool = True
     point_id: int | None = None
+    from_store: bool = False
+    """True when an identical stored point answered the request (nothing was optimised)."""
 
     @property
     def F(self) -> np.ndarray:
@@ -382,6 +384,15 @@ def pareto_point(
     if method is not None:
         problem = problem.with_changes(planning={"optimizer": method})
     norm = problem.planning.rho_normalised if normalised is None else normalised
+    if store is not None and method is None and normalised is None and max_evals is None:
+        # Same problem key (which fixes the optimiser, rho normalisation and point budget), same
+        # weights and rho: the stored point answers, as a repeated plan is answered by its stages.
+        for payload in store.list_points(result.problem_key):
+            same_w = payload.get("weights") is not None and np.array_equal(np.asarray(payload["weights"]), w)
+            if same_w and payload.get("rho") == rho and payload["result"].get("status") != "cancelled":
+                stage = StageResult.from_payload(payload, point_id=payload.get("id"))
+                stage.from_store = True
+                return stage
     z0 = _warm_start(result, store, w, rho, norm)
     goal = Goal(
         "tchebycheff",

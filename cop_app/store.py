@@ -34,12 +34,18 @@ loss may roll back the last few commits. These are recomputable planning results
 every commit that ``FULL`` costs is not worth it. Concurrent writers wait for each other up to the
 busy timeout of 10 s.
 
-**Corruption handling** loses nothing. A row whose payload cannot be decoded raises
-:class:`StoreError` naming the key and stage (or point id, or blob name) and is logged;
-:meth:`ResultStore.list_points` skips such rows with a warning. A file at the store path that is not
-an SQLite database, or whose SQLite structure is corrupt, is never deleted: it is renamed aside to
-``<name>.corrupt-<timestamp>`` (with its ``-wal``/``-shm`` side files, if any) and a fresh store is
-started; :attr:`ResultStore.recovered_from` then holds the path it was moved to.
+**Corruption handling** loses nothing and never touches what is not a store. A row whose payload
+cannot be decoded raises :class:`StoreError` naming the key and stage (or point id, or blob name)
+and is logged; :meth:`ResultStore.list_points` skips such rows with a warning. Opening refuses,
+with a :class:`StoreError` and without creating, renaming or writing anything, a path that is a
+folder or not a regular file, a non-empty file that is not an SQLite database, an SQLite database
+of another application, and a damaged SQLite file. :func:`check_store` reports what is readable,
+:func:`repair_store` copies every readable row into a fresh store, moving the damaged file aside
+to ``<name>.corrupt-<timestamp>`` (with its ``-wal``/``-shm`` side files), and
+:func:`export_store` writes every readable row to a JSON file (``cop-app store check|repair|export``).
+
+**Checkpoints.** Every stage and point write is followed by a passive WAL checkpoint, so finished
+stages are in the main file (not only in the ``-wal`` side file) as soon as they are stored.
 
 One :class:`ResultStore` may be shared by the threads of one process (one connection, guarded by a
 lock); each process opens its own (do not carry an open store across ``fork``).
@@ -52,6 +58,7 @@ import json
 import logging
 import os
 import sqlite3
+import stat
 import threading
 import time
 from collections.abc import Iterator, Mapping
@@ -67,9 +74,13 @@ __all__ = [
     "STORE_ENV_VAR",
     "ResultStore",
     "StoreError",
+    "check_store",
+    "check_store_path",
     "decode_payload",
     "default_store_path",
     "encode_payload",
+    "export_store",
+    "repair_store",
 ]
 
 logger = logging.getLogger(__name__)
@@ -236,11 +247,13 @@ class ResultStore:
 
     Attributes:
         path: the database file.
-        recovered_from: where a damaged file found at ``path`` was moved to, or ``None``.
+        recovered_from: always ``None`` (kept for compatibility: opening never moves a file; see
+            :func:`repair_store`).
 
     Raises:
-        StoreError: the file was written by a newer schema version, belongs to another application,
-            or cannot be opened at all.
+        StoreError: the path is a folder or not a regular file, the file is not an SQLite database,
+            belongs to another application, is damaged, was written by a newer schema version, or
+            cannot be opened at all. Nothing is created, renamed or written in these cases.
     """
 
     def __init__(self, path: str | Path | None = None) -> None:
@@ -250,6 +263,7 @@ class ResultStore:
         # thread while a transaction() is open would otherwise see its uncommitted rows.
         self._lock = threading.RLock()
         self._depth = 0
+        check_store_path(self.path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -265,31 +279,26 @@ class ResultStore:
         return conn
 
     def _open(self) -> sqlite3.Connection:
-        if _is_foreign_file(self.path):
-            # Checked before SQLite sees the file: on close SQLite would delete a side -wal file.
-            self._move_aside("it does not start with the SQLite header")
-        for attempt in range(3):
-            conn = None
-            try:
-                conn = self._connect()
-                self._prepare(conn)
-                return conn
-            except sqlite3.DatabaseError as e:
-                if conn is not None:
-                    conn.close()
-                if getattr(e, "sqlite_errorcode", None) not in (sqlite3.SQLITE_NOTADB, sqlite3.SQLITE_CORRUPT):
-                    raise StoreError(f"{self.path}: cannot open the store: {e}") from e
-                if attempt == 2:
-                    raise StoreError(f"{self.path}: still unreadable after moving the damaged file aside: {e}") from e
-                if attempt == 0 and e.sqlite_errorcode == sqlite3.SQLITE_NOTADB and _has_sqlite_header(self.path):
-                    # Another process has just replaced the file with a fresh store: open that one.
-                    continue
-                self._move_aside(str(e))
-            except BaseException:
-                if conn is not None:
-                    conn.close()
-                raise
-        raise AssertionError("unreachable")
+        # Checked before SQLite sees the file: SQLite would write into (or beside) any file.
+        check_store_path(self.path)
+        conn = None
+        try:
+            conn = self._connect()
+            self._prepare(conn)
+            return conn
+        except sqlite3.DatabaseError as e:
+            if conn is not None:
+                conn.close()
+            if getattr(e, "sqlite_errorcode", None) in (sqlite3.SQLITE_NOTADB, sqlite3.SQLITE_CORRUPT):
+                raise StoreError(
+                    f"{self.path}: a damaged store ({e}); nothing was changed: run 'cop-app store repair "
+                    f"{self.path}' or use another --store"
+                ) from e
+            raise StoreError(f"{self.path}: cannot open the store: {e}") from e
+        except BaseException:
+            if conn is not None:
+                conn.close()
+            raise
 
     def _prepare(self, conn: sqlite3.Connection) -> None:
         """Check the schema version (touching nothing if it is unknown), switch to WAL, create tables."""
@@ -334,28 +343,6 @@ class ResultStore:
         if version < 1:
             raise StoreError(f"{self.path}: invalid store schema version {version}")
         return version
-
-    def _move_aside(self, reason: str) -> None:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        aside = self.path.with_name(f"{self.path.name}.corrupt-{stamp}")
-        n = 1
-        while aside.exists():
-            n += 1
-            aside = self.path.with_name(f"{self.path.name}.corrupt-{stamp}-{n}")
-        try:
-            os.replace(self.path, aside)
-            for suffix in _SIDE_FILES:
-                side = self.path.with_name(self.path.name + suffix)
-                if side.exists():
-                    os.replace(side, aside.with_name(aside.name + suffix))
-        except FileNotFoundError:
-            return  # another process moved it first
-        except OSError as e:
-            raise StoreError(f"{self.path}: damaged ({reason}) and cannot be moved aside: {e}") from e
-        logger.warning(
-            "%s is not a readable result store (%s); moved it to %s and started a fresh store", self.path, reason, aside
-        )
-        self.recovered_from = aside
 
     # ---- lifetime --------------------------------------------------------------------------------
 
@@ -437,6 +424,20 @@ class ResultStore:
             finally:
                 self._depth = 0
 
+    def checkpoint(self) -> None:
+        """Copy the committed WAL content into the main file (passive: never waits for readers).
+
+        Skipped inside a :meth:`transaction` (nothing is committed yet); a busy database is not an
+        error (the next checkpoint catches up).
+        """
+        with self._lock:
+            if self._depth or self._conn is None:
+                return
+            try:
+                self._conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            except sqlite3.Error as e:  # pragma: no cover - a checkpoint is an optimisation
+                logger.debug("%s: checkpoint skipped: %s", self.path, e)
+
     def _encode(self, payload: Mapping[str, Any], what: str) -> tuple[str, bytes | None]:
         try:
             return encode_payload(payload)
@@ -489,6 +490,7 @@ class ResultStore:
                 "arrays = excluded.arrays",
                 (key, stage, time.time(), doc, arrays),
             )
+        self.checkpoint()
 
     def get_stage(self, key: str, stage: str) -> dict[str, Any] | None:
         """The stored result of ``stage`` for ``key``, or ``None``.
@@ -514,6 +516,7 @@ class ResultStore:
             )
             point_id = cursor.lastrowid
         assert point_id is not None
+        self.checkpoint()
         return int(point_id)
 
     def get_point(self, point_id: int) -> dict[str, Any] | None:
@@ -578,12 +581,38 @@ class ResultStore:
         return [r[0] for r in rows if r[0].startswith(prefix)]
 
 
-def _is_foreign_file(path: Path) -> bool:
-    """A non-empty file that is not an SQLite database (an empty file is a valid empty database)."""
+def check_store_path(path: Path) -> None:
+    """Refuse a path that is not, and cannot become, a COP Studio store; touches nothing.
+
+    Allowed: a missing file (its folder may be missing too), an empty regular file, or a regular
+    file starting with the SQLite header (its tables are checked on open).
+
+    Raises:
+        StoreError: a folder, a device or other non-regular file, a file below a file, or a
+            non-empty file that is not an SQLite database; the message names the path.
+    """
+    path = Path(path)
     try:
-        return path.stat().st_size > 0 and not _has_sqlite_header(path)
-    except OSError:
-        return False
+        st = path.stat()
+    except FileNotFoundError:
+        for parent in path.parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise StoreError(f"{path}: cannot be a store: {parent} is a file, not a folder") from None
+                return
+        return
+    except NotADirectoryError:
+        raise StoreError(f"{path}: cannot be a store: a part of the path is a file, not a folder") from None
+    except OSError as e:
+        raise StoreError(f"{path}: cannot be a store: {e}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise StoreError(f"{path}: is a folder, not a store file; give a file path such as {path / 'results.sqlite'}")
+    if not stat.S_ISREG(st.st_mode):
+        raise StoreError(f"{path}: is not a regular file; refusing to use it as the store")
+    if st.st_size > 0 and not _has_sqlite_header(path):
+        raise StoreError(
+            f"{path}: is not a COP Studio store (not an SQLite file); it was left untouched: give another --store"
+        )
 
 
 def _has_sqlite_header(path: Path) -> bool:
@@ -592,3 +621,195 @@ def _has_sqlite_header(path: Path) -> bool:
             return f.read(len(_SQLITE_HEADER)) == _SQLITE_HEADER
     except OSError:
         return False
+
+
+# --------------------------------------------------------------------------------------------------
+# check, repair, export
+
+
+_ROW_TABLES = {
+    "problems": ("key", "name", "created", "doc", "arrays"),
+    "stages": ("key", "stage", "updated", "doc", "arrays"),
+    "points": ("id", "key", "created", "doc", "arrays"),
+    "blobs": ("key", "name", "updated", "doc", "arrays"),
+}
+_PROBE_LIMIT = 10_000
+"""Row ids probed one by one past a damaged page before giving up on a table."""
+
+
+def _salvage_rows(conn: sqlite3.Connection, table: str) -> tuple[list[tuple], int]:
+    """Every readable row of ``table`` (by rowid), and how many read failures were met.
+
+    A damaged b-tree page makes a full scan fail part-way; rows after it are reached by seeking
+    to the next rowid, probing one id at a time past the damage.
+    """
+    cols = ", ".join(_ROW_TABLES[table])
+    rows: list[tuple] = []
+    failures, last, probes, size = 0, 0, 0, 200
+    while probes < _PROBE_LIMIT:
+        try:
+            batch = conn.execute(
+                f"SELECT rowid, {cols} FROM {table} WHERE rowid > ? ORDER BY rowid LIMIT ?", (last, size)
+            ).fetchall()
+        except sqlite3.DatabaseError:
+            if size > 1:  # the batch crossed the damage: read up to it one row at a time
+                size = 1
+                continue
+            failures += 1
+            probes += 1
+            last += 1
+            continue
+        if not batch:
+            break
+        rows.extend(r[1:] for r in batch)
+        last, probes, size = batch[-1][0], 0, 200
+    return rows, failures
+
+
+def _open_readonly(path: Path) -> sqlite3.Connection:
+    check_store_path(path)
+    if not path.is_file():
+        raise StoreError(f"{path}: no such store")
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, isolation_level=None)
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.DatabaseError as e:
+        raise StoreError(f"{path}: its SQLite structure is unreadable ({e}); nothing can be salvaged") from e
+    foreign = sorted(t for t in tables if not t.startswith("sqlite_") and t not in {*_ROW_TABLES, "schema_version"})
+    if foreign or "schema_version" not in tables:
+        conn.close()
+        raise StoreError(f"{path}: not a COP Studio result store (tables: {', '.join(sorted(tables)) or 'none'})")
+    return conn
+
+
+def _readable(path: Path) -> tuple[dict[str, list[tuple]], dict[str, list[str]], str]:
+    """(rows that decode, per table; descriptions of damaged rows, per table; integrity_check text)."""
+    conn = _open_readonly(path)
+    try:
+        try:
+            integrity = "; ".join(r[0] for r in conn.execute("PRAGMA integrity_check(20)").fetchall())
+        except sqlite3.DatabaseError as e:
+            integrity = str(e)
+        good: dict[str, list[tuple]] = {}
+        bad: dict[str, list[str]] = {}
+        for table in _ROW_TABLES:
+            try:
+                rows, failures = _salvage_rows(conn, table)
+            except sqlite3.DatabaseError as e:
+                rows, failures = [], 1
+                bad.setdefault(table, []).append(f"table unreadable: {e}")
+            if failures:
+                bad.setdefault(table, []).append(f"{failures} unreadable row id(s) or page(s)")
+            for row in rows:
+                try:
+                    decode_payload(row[-2], row[-1])
+                    good.setdefault(table, []).append(row)
+                except Exception as e:  # noqa: BLE001 - any failure to decode is a damaged row
+                    bad.setdefault(table, []).append(f"{row[0]!r}/{row[1]!r}: {type(e).__name__}: {e}")
+        return good, bad, integrity
+    finally:
+        conn.close()
+
+
+def check_store(path: str | Path) -> dict[str, Any]:
+    """What is readable in a store, without changing it.
+
+    Returns:
+        ``{"path", "ok", "integrity", "rows": {table: readable count}, "damaged": {table: [text]}}``;
+        ``ok`` is true when SQLite's integrity check passes and every row decodes.
+
+    Raises:
+        StoreError: the file is not a COP Studio store, or its structure is unreadable.
+    """
+    good, bad, integrity = _readable(Path(path))
+    return {
+        "path": str(path),
+        "ok": integrity == "ok" and not bad,
+        "integrity": integrity,
+        "rows": {t: len(good.get(t, [])) for t in _ROW_TABLES},
+        "damaged": bad,
+    }
+
+
+def repair_store(path: str | Path) -> dict[str, Any]:
+    """Copy every readable row into a fresh store at ``path``; the damaged file is moved aside.
+
+    Returns:
+        :func:`check_store`'s report of the damaged file plus ``"moved_to"`` (its new name).
+    """
+    path = Path(path)
+    good, bad, integrity = _readable(path)
+    fresh = path.with_name(f"{path.name}.repair-{os.getpid()}")
+    for suffix in ("", *_SIDE_FILES):
+        Path(f"{fresh}{suffix}").unlink(missing_ok=True)
+    with ResultStore(fresh) as out, out.transaction():
+        for table, cols in _ROW_TABLES.items():
+            for row in good.get(table, []):
+                marks = ", ".join("?" * len(cols))
+                out._execute(f"INSERT OR REPLACE INTO {table} ({', '.join(cols)}) VALUES ({marks})", tuple(row))
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    aside = path.with_name(f"{path.name}.corrupt-{stamp}")
+    n = 1
+    while aside.exists():
+        n += 1
+        aside = path.with_name(f"{path.name}.corrupt-{stamp}-{n}")
+    os.replace(path, aside)
+    for suffix in _SIDE_FILES:
+        side = Path(f"{path}{suffix}")
+        if side.exists():
+            os.replace(side, Path(f"{aside}{suffix}"))
+    os.replace(fresh, path)
+    for suffix in _SIDE_FILES:
+        Path(f"{fresh}{suffix}").unlink(missing_ok=True)
+    logger.warning("%s: repaired; the damaged file is now %s", path, aside)
+    return {
+        "path": str(path),
+        "ok": integrity == "ok" and not bad,
+        "integrity": integrity,
+        "rows": {t: len(good.get(t, [])) for t in _ROW_TABLES},
+        "damaged": bad,
+        "moved_to": str(aside),
+    }
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return {"dtype": str(x.dtype), "shape": list(x.shape), "data": x.tolist()}
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def export_store(path: str | Path, out: str | Path) -> dict[str, Any]:
+    """Write every readable row of a store to one JSON file (arrays as ``{"dtype", "shape", "data"}``).
+
+    Returns:
+        :func:`check_store`'s report plus ``"out"``.
+    """
+    path, out = Path(path), Path(out)
+    good, bad, integrity = _readable(path)
+    doc: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "source": str(path)}
+    for table, cols in _ROW_TABLES.items():
+        items = []
+        for row in good.get(table, []):
+            item = dict(zip(cols[:-2], row[:-2], strict=True))
+            item["payload"] = _jsonable(decode_payload(row[-2], row[-1]))
+            items.append(item)
+        doc[table] = items
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(doc, allow_nan=True))
+        os.replace(tmp, out)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise StoreError(f"{out}: cannot write the export: {e.strerror or e}") from e
+    return {
+        "path": str(path),
+        "ok": integrity == "ok" and not bad,
+        "integrity": integrity,
+        "rows": {t: len(good.get(t, [])) for t in _ROW_TABLES},
+        "damaged": bad,
+        "out": str(out),
+    }

@@ -39,7 +39,7 @@ def validate_weights(weights, name: str = "weights") -> np.ndarray:
         raise PresetError(f"{name}: expected 3 numbers, got {weights!r}") from None
     if w.shape != (3,):
         raise PresetError(f"{name}: expected 3 numbers (w_Pi, w_Theta, w_E2LOG), got {w.size}")
-    if not np.all(np.isfinite(w)) or np.any(w < 0):
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > 1):  # > 1 first: a sum of 1e308s overflows
         raise PresetError(f"{name}: each weight must be in [0, 1], got {w.tolist()}")
     if abs(w.sum() - 1.0) > 1e-6:
         raise PresetError(f"{name}: weights must sum to 1 (the simplex), got sum {w.sum():.6g}")

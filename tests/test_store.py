@@ -1,5 +1,5 @@
 """Tests of the result store: lossless payloads, replace/ordering semantics, crash safety under SIGKILL,
-a reader process running against a writer process, and recovery from damaged files and rows.
+a reader process running against a writer process, and refusal of paths that are not stores, and check/repair/export of damaged stores.
 
 The payload oracle compares arrays bit for bit (dtype, shape, ``tobytes()``) and scalars by exact type
 and value, so a silent conversion (float32 → float64, bool → int, NaN → None) fails the test.
@@ -33,9 +33,12 @@ from cop_app.store import (
     STORE_ENV_VAR,
     ResultStore,
     StoreError,
+    check_store,
     decode_payload,
     default_store_path,
     encode_payload,
+    export_store,
+    repair_store,
 )
 
 KEY = "0123456789abcdef"
@@ -411,38 +414,118 @@ def test_reader_process_sees_consistent_snapshots_while_a_writer_process_writes(
 # ---- damaged files and rows ----------------------------------------------------------------------
 
 
-def test_garbage_file_is_moved_aside_and_a_fresh_store_works(tmp_path: Path, caplog: pytest.LogCaptureFixture):
-    path = tmp_path / "results.sqlite"
-    garbage = b"this is not an SQLite database\x00\xff" * 200
-    path.write_bytes(garbage)
-    Path(f"{path}-wal").write_bytes(b"stale side file")
-    with caplog.at_level(logging.WARNING, logger="cop_app.store"):
-        s = ResultStore(path)
-    aside = s.recovered_from
-    assert aside is not None and aside.parent == tmp_path and aside.name.startswith("results.sqlite.corrupt-")
-    assert aside.read_bytes() == garbage
-    assert Path(f"{aside}-wal").read_bytes() == b"stale side file"
-    assert any(str(path) in r.getMessage() and str(aside) in r.getMessage() for r in caplog.records)
-    s.put_stage(KEY, "cop", {"x": np.arange(3)})
-    s.close()
-    with ResultStore(path) as s2:
-        assert s2.recovered_from is None
-        assert_same({"x": np.arange(3)}, s2.get_stage(KEY, "cop"))
-    # a second recovery in the same second does not overwrite the first copy
-    path.write_bytes(b"garbage again" * 100)
-    with ResultStore(path) as s3:
-        assert s3.recovered_from is not None and s3.recovered_from != aside
-    assert aside.read_bytes() == garbage
+def _snapshot(folder: Path) -> dict[str, bytes | None]:
+    """Every entry below ``folder``: file bytes, or None for a folder."""
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None) for p in sorted(folder.rglob("*"))}
 
 
-def test_file_with_an_sqlite_header_but_garbage_after_it_is_moved_aside(tmp_path: Path):
+@pytest.mark.parametrize(
+    "kind", ["text file", "folder", "folder with files", "binary garbage with a -wal side file", "below a file"]
+)
+def test_a_path_that_is_not_a_store_is_refused_and_left_untouched(tmp_path: Path, kind: str):
+    if kind == "text file":
+        path = tmp_path / "notes.txt"
+        path.write_text("my notes\n" * 100)
+    elif kind == "folder":
+        path = tmp_path / "results"
+        path.mkdir()
+    elif kind == "folder with files":
+        path = tmp_path / "project"
+        path.mkdir()
+        (path / "a.py").write_text("print(1)\n")
+    elif kind == "binary garbage with a -wal side file":
+        path = tmp_path / "results.sqlite"
+        path.write_bytes(b"this is not an SQLite database\x00\xff" * 200)
+        Path(f"{path}-wal").write_bytes(b"stale side file")
+    else:
+        (tmp_path / "file").write_text("x")
+        path = tmp_path / "file" / "results.sqlite"
+    before = _snapshot(tmp_path)
+    with pytest.raises(StoreError, match=re.escape(str(path))):
+        ResultStore(path)
+    assert _snapshot(tmp_path) == before, "refusing must not create, rename or change anything"
+
+
+def test_a_damaged_sqlite_file_is_refused_untouched_and_repair_keeps_its_readable_rows(tmp_path: Path):
     path = tmp_path / "results.sqlite"
     damaged = b"SQLite format 3\x00" + b"\x07" * 5000
     path.write_bytes(damaged)
+    with pytest.raises(StoreError, match="damaged.*store repair"):
+        ResultStore(path)
+    assert path.read_bytes() == damaged and sorted(os.listdir(tmp_path)) == ["results.sqlite"]
+    with pytest.raises(StoreError, match="unreadable|not a COP Studio"):
+        repair_store(path)  # nothing of it can be read: it stays where it is
+    assert path.read_bytes() == damaged
+
+
+def _store_with_rows(path: Path, n: int = 400) -> None:
     with ResultStore(path) as s:
-        assert s.recovered_from is not None and s.recovered_from.read_bytes() == damaged
-        s.add_point(KEY, {"ok": True})
-        assert s.list_points(KEY) == [{"ok": True, "id": 1}]
+        s.put_problem(KEY, {"name": "demo"})
+        for i in range(n):
+            s.put_stage(KEY, f"stage{i:04d}", {"i": i, "x": np.full(60, float(i))})
+        s.add_point(KEY, {"weights": [0.2, 0.3, 0.5]})
+    with sqlite3.connect(path) as raw:  # fold the WAL into the main file, as a closed store is
+        raw.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    raw.close()
+
+
+def test_damage_inside_pages_and_rows_is_found_by_check_and_repaired(tmp_path: Path):
+    path = tmp_path / "results.sqlite"
+    _store_with_rows(path)
+    with sqlite3.connect(path) as raw:
+        raw.execute("UPDATE stages SET doc = 'not json' WHERE stage = 'stage0007'")
+        page_size = raw.execute("PRAGMA page_size").fetchone()[0]
+        pages = raw.execute("PRAGMA page_count").fetchone()[0]
+    raw.close()
+    assert check_store(path)["ok"] is False
+    # overwrite one page in the middle of the file (a leaf of the stages table) with garbage
+    data = bytearray(path.read_bytes())
+    victim = pages // 2
+    data[victim * page_size : (victim + 1) * page_size] = b"\xa5" * page_size
+    path.write_bytes(bytes(data))
+    report = check_store(path)
+    assert not report["ok"] and report["integrity"] != "ok"
+    assert "stages" in report["damaged"]
+    kept = report["rows"]["stages"]
+    assert 300 < kept < 399, report  # most rows survive; the damaged page and row do not
+    repaired = repair_store(path)
+    aside = Path(repaired["moved_to"])
+    assert aside.read_bytes() == bytes(data), "the damaged original is kept byte for byte"
+    after = check_store(path)
+    assert after["ok"] and after["integrity"] == "ok" and after["rows"]["stages"] == kept
+    with ResultStore(path) as s:
+        stages = s.list_stages(KEY)
+        assert len(stages) == kept and "stage0007" not in stages
+        for name in stages:
+            i = int(name[5:])
+            assert_same({"i": i, "x": np.full(60, float(i))}, s.get_stage(KEY, name))
+        assert s.get_problem(KEY) == {"name": "demo"}
+
+
+def test_export_writes_every_readable_row_as_json(tmp_path: Path):
+    import json
+
+    path = tmp_path / "results.sqlite"
+    _store_with_rows(path, n=5)
+    out = tmp_path / "dump.json"
+    report = export_store(path, out)
+    doc = json.loads(out.read_text())
+    assert report["ok"] and [r["stage"] for r in doc["stages"]] == [f"stage{i:04d}" for i in range(5)]
+    assert doc["stages"][3]["payload"]["x"] == {"dtype": "float64", "shape": [60], "data": [3.0] * 60}
+    assert doc["points"][0]["payload"] == {"weights": [0.2, 0.3, 0.5]}
+
+
+def test_each_stored_stage_is_checkpointed_into_the_main_file(tmp_path: Path):
+    """A finished stage survives losing the -wal file (a crash plus a careless clean-up)."""
+    path = tmp_path / "results.sqlite"
+    s = ResultStore(path)
+    for i in range(5):
+        s.put_stage(KEY, f"s{i}", {"i": i})
+    copy = tmp_path / "copy.sqlite"
+    copy.write_bytes(path.read_bytes())  # the main file alone, without its -wal, while the store is open
+    s.close()
+    with ResultStore(copy) as c:
+        assert c.list_stages(KEY) == [f"s{i}" for i in range(5)]
 
 
 def test_newer_schema_version_is_refused_and_left_alone(tmp_path: Path):

@@ -411,7 +411,7 @@ class Studio:
                         self.state.progress.pop("point", None)
                     self.notify("status", "progress", "error")
                 return
-            point_id = self.store.add_point(key, result["stage"])
+            point_id = result.get("point_id") or self.store.add_point(key, result["stage"])
             name = point_name(point_id)
             self.store.put_blob(key, _trajectory_blob(name), result["trajectory"])
             if not self._is_current(key):

@@ -13,6 +13,8 @@ sees the state of that moment (e.g. what is still left to evaluate).
   as a ``cancel()`` callable that the optimiser polls at every objective evaluation.
 * **Progress** and partial results travel through a Manager queue; a relay thread hands them to
   the job's ``on_message`` in the server (never after the job's ``on_done``).
+* **Parent death**: workers and the Manager process die with the server, even after ``SIGKILL``
+  (:func:`cop_app.lifetime.die_with_parent`).
 * **Crash recovery**: a worker that dies (e.g. SIGKILL) breaks the pool; every job in it reports
   an error through ``on_error``, the pool is replaced and waiting requests run on the new one.
 
@@ -32,7 +34,10 @@ from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
+from multiprocessing.managers import SyncManager
 from typing import Any
+
+from cop_app.lifetime import die_with_parent
 
 log = logging.getLogger(__name__)
 
@@ -91,8 +96,9 @@ class _Request:
     label: str
 
 
-def _init_worker() -> None:
-    """Worker start: one BLAS thread (2 shared cores), lower priority than the server."""
+def _init_worker(parent_pid: int | None = None) -> None:
+    """Worker start: dies with the server, one BLAS thread (2 shared cores), lower priority."""
+    die_with_parent(parent_pid)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     try:
@@ -132,7 +138,8 @@ class JobManager:
         self.starts: collections.Counter[str] = collections.Counter()
         self.pool_replacements = 0
         self._ctx = multiprocessing.get_context("spawn")
-        self._manager = self._ctx.Manager()
+        self._manager = SyncManager(ctx=self._ctx)
+        self._manager.start(die_with_parent, (os.getpid(),))  # the Manager process dies with the server too
         self._queue = self._manager.Queue()
         self._executor = self._new_executor()
         self._cond = threading.Condition()
@@ -252,7 +259,9 @@ class JobManager:
 
     # ------------------------------------------------------------------ internals
     def _new_executor(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx, initializer=_init_worker)
+        return ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=self._ctx, initializer=_init_worker, initargs=(os.getpid(),)
+        )
 
     def _emit_later(self, event: JobEvent) -> None:
         """Queue an event while holding the condition; :meth:`_flush_events` sends it after."""

@@ -12,12 +12,21 @@ Layout (all elements on ``server.gui``/``server.scene``, shared by every browser
 
 One drawing thread redraws the parts of the page that the :class:`~cop_app.app.controller.Studio`
 reports as changed (coalesced, so a burst of progress messages costs one redraw).
+
+Start-up order: the address is checked and the port bound first (:func:`check_bind`: a bad host
+or port, or a port in use, fails in well under a second, before any worker starts or the store
+is opened), then the web server is started and guarded (:mod:`cop_app.app.access`: only the
+page's own origin, optionally with a per-run token), and only then the workers and the store.
 """
 
 from __future__ import annotations
 
+import errno
+import ipaddress
 import logging
+import secrets
 import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,6 +34,7 @@ from dataclasses import dataclass, field
 import viser
 
 from cop_app.app import panels
+from cop_app.app.access import AccessPolicy, install_guards, page_url
 from cop_app.app.controller import Studio
 from cop_app.app.scene import SceneView
 
@@ -46,11 +56,12 @@ class App:
     port: int
     host: str
     _drawers: list[Drawer] = field(repr=False)
+    token: str | None = field(default=None, repr=False)
 
     @property
     def url(self) -> str:
-        host = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
-        return f"http://{host}:{self.port}"
+        """The page to open (with the token in its websocket address when there is one)."""
+        return page_url(self.host, self.port, self.token)
 
     def stop(self) -> None:
         """Stop drawing, the animation, the workers and the web server."""
@@ -140,18 +151,88 @@ class Drawer:
                 pass
 
 
+class BindError(ValueError):
+    """The dashboard cannot listen on the requested address (one-line message naming --host/--port)."""
+
+
+def check_bind(host: str, port: int, *, port_auto: bool = False) -> int:
+    """Check that ``host:port`` can be listened on, by binding and closing a socket; returns the port.
+
+    Args:
+        host: an IP address or a name that resolves without DNS delay issues (``localhost``).
+        port: 1-65535; 0 picks a free port.
+        port_auto: if ``port`` is in use, return the next free port (up to 100 further) instead.
+
+    Raises:
+        BindError: port out of range, an address that does not resolve or is not on this machine,
+            a port in use (without ``port_auto``) or not permitted.
+    """
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise BindError(f"--port: {port!r} is outside the allowed range [1, 65535] (0: any free port)")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError, ValueError) as exc:
+        raise BindError(f"--host: {host!r} is not an address of this machine ({exc})") from None
+    family, _, _, _, address = infos[0]
+    for candidate in range(port, min(port + 101, 65536) if port_auto and port else port + 1):
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the web server does
+            sock.bind((address[0], candidate, *address[2:]))
+            sock.listen(1)
+            return sock.getsockname()[1] if candidate == 0 else candidate
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE and port_auto:
+                continue
+            if exc.errno == errno.EADDRINUSE:
+                raise BindError(
+                    f"--port: {candidate} is in use (another server?); choose another --port or add --port-auto"
+                ) from None
+            if exc.errno == errno.EADDRNOTAVAIL:
+                raise BindError(f"--host: {host!r} is not an address of this machine") from None
+            if exc.errno == errno.EACCES:
+                raise BindError(f"--port: {candidate} needs privileges; use a port above 1023") from None
+            raise BindError(f"--host/--port: cannot listen on {host}:{candidate}: {exc.strerror}") from None
+        finally:
+            sock.close()
+    raise BindError(f"--port: {port}-{min(port + 100, 65535)} are all in use")
+
+
 def build_app(
-    preset: str = "demo", host: str = "127.0.0.1", port: int = 8080, workers: int = 2, store: str | None = None
+    preset: str = "demo",
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    workers: int = 2,
+    store: str | None = None,
+    *,
+    token: str | None = None,
+    port_auto: bool = False,
 ) -> App:
-    """Start the dashboard without blocking; returns the :class:`App` (``.server``, ``.port``, ``.stop()``)."""
-    if host not in LOOPBACK:
+    """Start the dashboard without blocking; returns the :class:`App` (``.server``, ``.port``, ``.url``, ``.stop()``).
+
+    Args:
+        token: a per-run token every websocket must carry (``"auto"``: a random one), or ``None``.
+        port_auto: take the next free port if ``port`` is in use (else :class:`BindError`).
+    """
+    if host not in LOOPBACK and not _is_loopback(host):
         log.warning(
-            "binding to %s: the dashboard has no authentication; anyone who can reach this address "
-            "can run jobs on this machine",
+            "binding to %s: anyone who can reach this address can run jobs on this machine%s",
             host,
+            "" if token else " (add --token to require a per-run token)",
         )
-    studio = Studio(preset, workers=workers, store=store)
+    if token == "auto":
+        token = secrets.token_urlsafe(24)
+    port = check_bind(host, port, port_auto=port_auto)
     server = viser.ViserServer(host=host, port=port, label="COP Studio", verbose=False)
+    if server.get_port() != port:  # taken between the check and the bind: refuse, never move silently
+        server.stop()
+        raise BindError(f"--port: {port} was taken while starting; choose another --port or add --port-auto")
+    try:
+        install_guards(server, AccessPolicy(host=host, port=port, token=token))
+        studio = Studio(preset, workers=workers, store=store)
+    except BaseException:
+        server.stop()
+        raise
     server.gui.configure_theme(
         show_share_button=False, control_width="large", brand_color=(31, 119, 180), titlebar_content=None
     )
@@ -197,18 +278,39 @@ def build_app(
         port=server.get_port(),
         host=host,
         _drawers=[fast, slow],
+        token=token,
     )
     log.info("COP Studio at %s (preset %s, %d workers, store %s)", app.url, preset, workers, studio.store.path)
     return app
 
 
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 def serve(
-    preset: str = "demo", host: str = "127.0.0.1", port: int = 8080, workers: int = 2, store: str | None = None
+    preset: str = "demo",
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    workers: int = 2,
+    store: str | None = None,
+    *,
+    token: bool | str | None = None,
+    port_auto: bool = False,
 ) -> None:
-    """Run the dashboard until interrupted (Ctrl-C)."""
+    """Run the dashboard until interrupted (Ctrl-C or SIGTERM).
+
+    Args:
+        token: ``True`` (or ``"auto"``) for a random per-run token, a string for that token, or
+            ``None``/``False`` for none.
+    """
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
-    app = build_app(preset, host=host, port=port, workers=workers, store=store)
+    token_arg = "auto" if token is True else (token or None)
+    app = build_app(preset, host=host, port=port, workers=workers, store=store, token=token_arg, port_auto=port_auto)
     print(f"COP Studio: open {app.url}  (Ctrl-C to stop)", flush=True)  # noqa: T201 - the user needs the URL
 
     def _terminate(signum, frame):

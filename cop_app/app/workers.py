@@ -185,7 +185,7 @@ def run_point(problem_dict: dict, plan_stages: dict, user_points: list, weights,
 
     Returns:
         ``{"status": <optimiser status> | "cancelled" | "error", "stage": payload, "trajectory":
-        payload, "message": str}``.
+        payload, "message": str, "point_id": id of the identical stored point that answered, or None}``.
     """
     from cop_app.config import PresetError
 
@@ -206,6 +206,7 @@ def run_point(problem_dict: dict, plan_stages: dict, user_points: list, weights,
         "message": stage.result.message,
         "stage": stage.to_payload(),
         "trajectory": trajectory_payload(problem, stage.z),
+        "point_id": stage.point_id if stage.from_store else None,  # an identical stored point answered
     }
 
 

@@ -1,0 +1,83 @@
+"""Child processes that die with their parent: no worker outlives a killed ``plan``, ``serve`` or ``campaign``.
+
+Call :func:`die_with_parent` first thing in a child process (as a ``ProcessPoolExecutor`` or
+``multiprocessing`` Manager ``initializer``). Two mechanisms, either one suffices:
+
+* **Linux parent-death signal** (``prctl(PR_SET_PDEATHSIG)`` through ``ctypes``): the kernel
+  signals the child the moment its parent goes, even after ``SIGKILL``. The kernel sends it when
+  the parent *thread* that started the child ends (a pool may start workers from a short-lived
+  thread), so the handler checks that the parent *process* is really gone (``os.getppid()``
+  changed: the child was re-parented) before ending the child, and ignores the signal otherwise.
+* **Watchdog** (every platform): a daemon thread polls ``os.getppid()`` every
+  :data:`WATCHDOG_INTERVAL_S` and ends the child once it has been re-parented.
+
+A child ends with ``os._exit(EXIT_CODE)``: no cleanup that could block on the dead parent's pipes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+
+__all__ = ["EXIT_CODE", "WATCHDOG_INTERVAL_S", "die_with_parent"]
+
+log = logging.getLogger(__name__)
+
+WATCHDOG_INTERVAL_S = 0.5
+"""How often the watchdog thread checks that the parent process is alive, s."""
+EXIT_CODE = 70
+"""Exit status of a child that ended because its parent died."""
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_DEATH_SIGNAL = signal.SIGUSR2 if hasattr(signal, "SIGUSR2") else None
+
+
+def _orphaned(parent_pid: int) -> bool:
+    return os.getppid() != parent_pid
+
+
+def _end_if_orphaned(parent_pid: int) -> None:
+    if _orphaned(parent_pid):
+        os._exit(EXIT_CODE)
+
+
+def _set_death_signal(parent_pid: int) -> bool:
+    """Arm ``PR_SET_PDEATHSIG`` (Linux, main thread only); True if armed."""
+    if not sys.platform.startswith("linux") or _DEATH_SIGNAL is None:
+        return False
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        signal.signal(_DEATH_SIGNAL, lambda _signum, _frame: _end_if_orphaned(parent_pid))
+        if libc.prctl(_PR_SET_PDEATHSIG, int(_DEATH_SIGNAL), 0, 0, 0) != 0:
+            log.debug("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+            return False
+    except (OSError, AttributeError, ValueError) as exc:  # pragma: no cover - exotic libc
+        log.debug("no parent-death signal: %s", exc)
+        return False
+    return True
+
+
+def _watchdog(parent_pid: int, interval_s: float) -> None:
+    while True:
+        time.sleep(interval_s)
+        _end_if_orphaned(parent_pid)
+
+
+def die_with_parent(parent_pid: int | None = None, *, interval_s: float = WATCHDOG_INTERVAL_S) -> None:
+    """End this process when its parent process ends (parent-death signal plus a watchdog thread).
+
+    Args:
+        parent_pid: the parent's process id, read by the parent and passed in (``os.getpid()`` in
+            the parent); ``None``: this process's current parent.
+        interval_s: watchdog polling period, s.
+    """
+    parent = os.getppid() if parent_pid is None else int(parent_pid)
+    _set_death_signal(parent)
+    _end_if_orphaned(parent)  # the parent may have died before the signal was armed
+    threading.Thread(target=_watchdog, args=(parent, interval_s), name="cop-parent-watchdog", daemon=True).start()
