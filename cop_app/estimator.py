@@ -112,7 +112,6 @@ import math
 import os
 import shutil
 import subprocess
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -123,6 +122,7 @@ import platformdirs
 from scipy.stats import chi2
 
 from cop_app.config import MODEL_VERSION, EstimationOptions, MetricOptions, VehicleParams
+from cop_app.flight import DEFAULT_CFLAGS, _compile_one, _library_intact
 from cop_app.model import NU, NX, dynamics, quat_multiply, specific_force_body
 
 NXA = NX + 2
@@ -382,38 +382,52 @@ def cache_dir() -> Path:
     return Path(env) if env else platformdirs.user_cache_path("cop-studio") / "casadi"
 
 
-def _compile(functions: tuple[ca.Function, ...], lib: Path) -> None:
-    """Generate C for the functions and build ``lib`` with the system C compiler (atomic replace)."""
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        name = lib.stem + ".c"
-        cg = ca.CodeGenerator(name, {"with_header": False})
-        for f in functions:
-            cg.add(f)
-        cg.generate(tmp + os.sep)
-        out = Path(tmp) / lib.name
-        cmd = [os.environ.get("CC", "cc"), "-O1", "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / name), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True, timeout=600)
-        os.replace(out, lib)
+def _source_hash() -> str:
+    """Hash of the modules that shape the EKF's expression graph: an edit never reuses a stale library."""
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in ("estimator.py", "model.py"):
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _library_key(vehicle: VehicleParams, dt_s: float, substeps: int, p_ref: tuple[float, float]) -> str:
+    """Cache key of the compiled EKF: model and estimator versions, their source, the compiler flags
+    (``COP_STUDIO_CFLAGS``, as for the flight libraries), the vehicle and the time step."""
+    flags = os.environ.get("COP_STUDIO_CFLAGS", DEFAULT_CFLAGS)
+    blob = json.dumps(
+        [MODEL_VERSION, _ESTIMATOR_VERSION, _source_hash(), flags, asdict(vehicle), dt_s, substeps, p_ref],
+        default=float,
+    )
+    return "ekf" + hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=16)
 def _functions(vehicle: VehicleParams, dt_s: float, substeps: int, p_ref: tuple[float, float], compiled: bool):
     """(step, meas, mode): compiled C from the on-disk cache (built once, about 1 s) when ``compiled``
-    and a C compiler exist, else CasADi's virtual machine (the whole filter about 2x slower)."""
+    and a C compiler exist, else CasADi's virtual machine (the whole filter about 2x slower).
+
+    The libraries are built, checksummed and verified exactly like the flight libraries
+    (:mod:`cop_app.flight`: same compiler flags, a SHA-256 sidecar checked before ``dlopen``, so a
+    truncated file is rebuilt instead of killing the process with SIGBUS)."""
     if compiled:
-        blob = json.dumps([MODEL_VERSION, _ESTIMATOR_VERSION, asdict(vehicle), dt_s, substeps, p_ref], default=float)
-        lib = cache_dir() / f"cop_ekf_{hashlib.sha256(blob.encode()).hexdigest()[:16]}.so"
+        key = _library_key(vehicle, dt_s, substeps, p_ref)
+        directory = cache_dir()
+        libs = {n: directory / f"cop_{key}_{n}.so" for n in ("ekf_step", "ekf_meas")}
         for attempt in ("cached", "built"):
             try:
                 if attempt == "built":
                     if shutil.which(os.environ.get("CC", "cc")) is None:
                         break
-                    _compile(_symbolic_functions(vehicle, dt_s, substeps, p_ref), lib)
-                if lib.is_file():
-                    return ca.external("ekf_step", str(lib)), ca.external("ekf_meas", str(lib)), f"compiled-{attempt}"
+                    directory.mkdir(parents=True, exist_ok=True)
+                    for fn in _symbolic_functions(vehicle, dt_s, substeps, p_ref):
+                        _compile_one(fn, key, directory)
+                if all(_library_intact(lib) for lib in libs.values()):
+                    step = ca.external("ekf_step", str(libs["ekf_step"]))
+                    meas = ca.external("ekf_meas", str(libs["ekf_meas"]))
+                    return step, meas, f"compiled-{attempt}"
             except (subprocess.SubprocessError, OSError, RuntimeError) as exc:
-                log.warning("EKF library %s unusable (%s)", lib, exc)
+                log.warning("EKF library %s unusable (%s)", libs["ekf_step"], exc)
     step, meas = _symbolic_functions(vehicle, dt_s, substeps, p_ref)
     return step, meas, "virtual-machine"
 

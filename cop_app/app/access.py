@@ -41,7 +41,10 @@ from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+import numpy as np
 import viser
+
+from cop_app.config import PresetError
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +190,30 @@ def refuse_value(handle: Any, updates: Mapping[str, Any]) -> str | None:
                 return f"[{i}]: {why}"
         return None
     return f"inputs of type {type(current).__name__} take no client values"
+
+
+def checked_number(value: Any, lo: float, hi: float, name: str) -> float:
+    """``value`` as a float if it is a finite number in [lo, hi], else :class:`PresetError` naming ``name``."""
+    why = _refuse_number(value, lo, hi)
+    if why is not None:
+        raise PresetError(f"{name}: {why}")
+    return float(value)
+
+
+def checked_target(target: Any) -> np.ndarray:
+    """(4,) target x, y, z [m], yaw [rad] from a client: four finite numbers, else :class:`PresetError`.
+
+    (Whether it lies in the admissible box is checked with the preset, by ``config.check_target``.)
+    """
+    if not isinstance(target, list | tuple | np.ndarray) or len(target) != 4:
+        raise PresetError("target: expected 4 numbers x, y, z, yaw")
+    for i, v in enumerate(target):
+        if isinstance(v, np.floating | np.integer):
+            v = v.item()
+        why = _refuse_number(v, None, None)
+        if why is not None:
+            raise PresetError(f"target[{i}]: {why}")
+    return np.asarray(target, dtype=float)
 
 
 def _refuse_number(value: Any, lo: Any, hi: Any) -> str | None:

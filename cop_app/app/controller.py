@@ -17,6 +17,7 @@ compiled library); otherwise, and for any missing trajectory, a worker does it.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -25,6 +26,7 @@ import numpy as np
 
 from cop_app import pipeline, tchebycheff
 from cop_app.app import workers as worker_fns
+from cop_app.app.access import checked_number, checked_target
 from cop_app.app.jobs import JobEvent, JobManager, JobSpec
 from cop_app.app.state import (
     RHO_LOG10_RANGE,
@@ -34,7 +36,7 @@ from cop_app.app.state import (
     point_name,
     simplex_rescale,
 )
-from cop_app.config import PresetError, load_preset
+from cop_app.config import PresetError, available_presets, load_preset
 from cop_app.pipeline import STAGES, PlanResult, StageResult
 from cop_app.plots import kind_label
 from cop_app.store import ResultStore, StoreError
@@ -73,6 +75,7 @@ class Studio:
 
     def __init__(self, preset: str = "demo", *, workers: int = 2, store: str | None = None, warm_up: bool = True):
         self.store = ResultStore(store)
+        self._initial_preset = preset  # the one preset outside presets/ a client may ask for (by its name)
         self._listeners: list[Listener] = []
         self._listeners_lock = threading.Lock()
         self.jobs = JobManager(workers, on_event=self._on_job_event)
@@ -201,7 +204,9 @@ class Studio:
     def load_problem(self, preset_name: str, target=None) -> str:
         """Switch to a preset (and target; ``None``: the preset's own). Returns an error text or ""."""
         try:
-            preset = load_preset(preset_name)
+            preset = load_preset(self._preset_source(preset_name))
+            if target is not None:
+                target = checked_target(target)
             new = self._read_problem(preset, target, previous=self.state)
         except PresetError as exc:
             with self.state.lock:
@@ -214,11 +219,27 @@ class Studio:
         self._after_load()
         return ""
 
+    def _preset_source(self, name) -> str:
+        """A client may load only a shipped preset, or the one the server started with (by its name)."""
+        shipped = available_presets()
+        if isinstance(name, str) and name in shipped:
+            return name
+        initial = self._initial_preset
+        if isinstance(name, str) and name in (initial, self._initial_name()):
+            return initial
+        raise PresetError(f"preset: {str(name)[:40]!r} is not allowed; expected one of {', '.join(shipped)}")
+
+    def _initial_name(self) -> str | None:
+        try:
+            return load_preset(self._initial_preset).name
+        except PresetError:
+            return None
+
     def set_target(self, target) -> str:
         """Plan for a custom target (x, y, z [m], yaw [rad]); returns the validation error or ""."""
         with self.state.lock:
             name = self.state.preset_name
-        return self.load_problem(name, np.asarray(target, dtype=float))
+        return self.load_problem(name, target)  # checked (four finite numbers) in load_problem
 
     # ------------------------------------------------------------------ choices
     def select(self, name: str) -> None:
@@ -232,7 +253,7 @@ class Studio:
 
     def set_shown(self, name: str, shown: bool) -> None:
         with self.state.lock:
-            if (name in self.state.shown) == bool(shown):
+            if name not in self.state.names() or (name in self.state.shown) == bool(shown):
                 return
             (self.state.shown.add if shown else self.state.shown.discard)(name)
         self.notify("scene", "plots", "selection")
@@ -240,7 +261,20 @@ class Studio:
             self.request_evaluations()
 
     def set_weight(self, index: int, value: float) -> tuple[float, float, float]:
-        """Move one weight; the others rescale proportionally (simplex). Auto-computes if enabled."""
+        """Move one weight; the others rescale proportionally (simplex). Auto-computes if enabled.
+
+        A weight index outside 0-2 or a value that is not a finite number in [0, 1] is refused: the
+        weights stay as they are (and the sliders are redrawn to them).
+        """
+        try:
+            if isinstance(index, bool) or index not in (0, 1, 2):
+                raise PresetError(f"weight index: expected 0, 1 or 2, got {index!r}")
+            value = checked_number(value, 0.0, 1.0, "weight")
+        except PresetError as exc:
+            log.warning("refused: %s", exc)
+            self.notify("weights")
+            with self.state.lock:
+                return self.state.weights
         with self.state.lock:
             self.state.weights = simplex_rescale(self.state.weights, index, value)
             weights, auto = self.state.weights, self.state.auto_compute and self.state.plan is not None
@@ -258,7 +292,15 @@ class Studio:
         return w
 
     def set_log10_rho(self, value: float) -> float:
+        """Set log10 ρ (clamped to RHO_LOG10_RANGE); a value that is not a finite number is refused."""
         lo, hi = RHO_LOG10_RANGE
+        try:
+            value = checked_number(value, -math.inf, math.inf, "log10 rho")
+        except PresetError as exc:
+            log.warning("refused: %s", exc)
+            self.notify("weights")
+            with self.state.lock:
+                return self.state.rho
         with self.state.lock:
             self.state.log10_rho = float(min(max(value, lo), hi))
             rho, auto = self.state.rho, self.state.auto_compute and self.state.plan is not None
@@ -517,6 +559,11 @@ class Studio:
 
     def request_export(self, name: str, fmt: str, deliver: Callable[[str, bytes], None]) -> bool:
         """The file of trajectory ``name`` in ``fmt`` ("csv" or "poly"), delivered to ``deliver``."""
+        from cop_app.export import FORMATS
+
+        if fmt not in FORMATS:
+            self._fail(f"export: format {str(fmt)[:20]!r} is not allowed; expected one of {', '.join(FORMATS)}")
+            return False
         with self.state.lock:
             result, problem = self.state.result_of(name), self.state.problem
         if result is None:
