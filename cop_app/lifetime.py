@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import multiprocessing
 import os
 import signal
 import sys
@@ -74,10 +75,14 @@ def die_with_parent(parent_pid: int | None = None, *, interval_s: float = WATCHD
 
     Args:
         parent_pid: the parent's process id, read by the parent and passed in (``os.getpid()`` in
-            the parent); ``None``: this process's current parent.
+            the parent); ``None``: the process that started this one, as ``multiprocessing``
+            recorded it at the start (not ``os.getppid()`` now: the parent may be gone already).
         interval_s: watchdog polling period, s.
     """
-    parent = os.getppid() if parent_pid is None else int(parent_pid)
+    if parent_pid is None:
+        starter = multiprocessing.parent_process()
+        parent_pid = starter.pid if starter is not None and starter.pid is not None else os.getppid()
+    parent = int(parent_pid)
     _set_death_signal(parent)
     _end_if_orphaned(parent)  # the parent may have died before the signal was armed
     threading.Thread(target=_watchdog, args=(parent, interval_s), name="cop-parent-watchdog", daemon=True).start()
