@@ -967,6 +967,22 @@ def run_campaign_cli(
     return 0 if result.status == "complete" else 1
 
 
+def _check_cli_arguments(args) -> None:
+    """Bounds of ``--targets``/``--workers``/``--seed`` and an ``--out`` that is (or can be) a folder."""
+    from cop_app.config import check_campaign_targets
+
+    check_campaign_targets(args.targets, "--targets")
+    if not 0 <= args.workers <= 64:
+        raise CampaignError(f"--workers: {args.workers} is outside the allowed range [0, 64]")
+    if not 0 <= args.seed <= 2**31 - 1:
+        raise CampaignError(f"--seed: {args.seed} is outside the allowed range [0, 2147483647]")
+    out = Path(args.out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise CampaignError(f"--out: {out} is a file; the campaign writes a folder (report.html, results.json, ...)")
+    if any(parent.exists() and not parent.is_dir() for parent in out.parents):
+        raise CampaignError(f"--out: {out} is below a file")
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m cop_app.campaign``: the same as ``cop-app campaign``."""
     ap = argparse.ArgumentParser(prog="python -m cop_app.campaign", description="the paper's evaluation campaign")
@@ -979,6 +995,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--store", help="result store path (default: OUT/store.sqlite)")
     args = ap.parse_args(argv)
     try:
+        _check_cli_arguments(args)  # every argument before the store is opened or anything runs
         store = ResultStore(args.store) if args.store else None
         try:
             return run_campaign_cli(args.preset, args.targets, args.workers, args.scheduler, args.out, store, args.seed)

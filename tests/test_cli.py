@@ -275,3 +275,30 @@ def test_bench_quick_writes_json_with_the_core_figures_and_their_spread(capsys, 
     speedup = next(r for n, r in rows.items() if n.startswith("speed-up"))
     assert speedup["ratio"] > 1.0
     assert "F_Pi, F_Theta and their exact gradients" in out
+
+
+def test_an_identical_point_is_answered_from_the_store(first_plan, cli_store, capsys):
+    """``plan --weights 0.2 0.3 0.5`` twice stores one point; the second call optimises nothing."""
+    from cop_app.store import ResultStore
+
+    argv = ["plan", "--preset", "demo", "--store", str(cli_store), "--weights", "0.2", "0.3", "0.5"]
+    code, out, err = _run(capsys, *argv)
+    assert code in (0, 1), err
+    key = pipeline.problem_for(load_preset("demo")).problem_key()
+    with ResultStore(cli_store) as s:
+        points = [p for p in s.list_points(key) if p["weights"] == [0.2, 0.3, 0.5]]
+    assert len(points) == 1
+    first_row = _table_rows(out)[f"point-{points[0]['id']}"]
+
+    def no_optimisation(*args, **kwargs):
+        raise AssertionError("an identical point was optimised again")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "run_stage", no_optimisation)
+        code, again, err = _run(capsys, *argv)
+    assert code in (0, 1), err
+    line = next(line for line in again.splitlines() if line.startswith("answered from the store"))
+    assert f"point-{points[0]['id']}" in line
+    assert _table_rows(again)[f"point-{points[0]['id']}"][:-1] == first_row[:-1]
+    with ResultStore(cli_store) as s:
+        assert len([p for p in s.list_points(key) if p["weights"] == [0.2, 0.3, 0.5]]) == 1
