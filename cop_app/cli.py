@@ -273,13 +273,15 @@ def cmd_export(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    from cop_app.app.server import check_bind, serve
+    from cop_app.app.access import check_bind  # light: the address is checked before viser is imported
     from cop_app.store import check_store_path, default_store_path
 
     _check_int(args.workers, "--workers", *WORKERS_RANGE)
+    check_bind(args.host, args.port, port_auto=args.port_auto)  # fails fast: nothing is started
     load_preset(args.preset)  # validate before starting anything
     check_store_path(Path(args.store).expanduser() if args.store else default_store_path())
-    check_bind(args.host, args.port, port_auto=args.port_auto)  # fails fast: no worker is started
+    from cop_app.app.server import serve
+
     serve(
         preset=args.preset,
         host=args.host,

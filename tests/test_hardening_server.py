@@ -400,6 +400,7 @@ def _connected(page, timeout_s: float) -> bool:
 
 @needs_chromium
 @pytest.mark.browser
+@pytest.mark.slow  # about 30-50 s on 2 busy cores; the raw-websocket tests above cover the same rules by default
 def test_browser_own_page_works_foreign_page_and_rebinding_are_refused(chromium, app, foreign_site):
     own = chromium.new_page()
     own.goto(app.url)
@@ -424,6 +425,7 @@ def test_browser_own_page_works_foreign_page_and_rebinding_are_refused(chromium,
 
 @needs_chromium
 @pytest.mark.browser
+@pytest.mark.slow  # about 30-50 s on 2 busy cores; the raw-websocket tests above cover the same rules by default
 def test_browser_token_url_works_and_the_plain_url_is_refused(chromium, token_app):
     plain = chromium.new_page()
     plain.goto(f"http://127.0.0.1:{token_app.port}/")

@@ -1,6 +1,7 @@
 """COP Studio's browser dashboard (viser): ``cop-app serve``.
 
 * :mod:`~cop_app.app.server`: ``serve()`` and ``build_app()``, the layout, the drawing threads;
+* :mod:`~cop_app.app.access`: who may connect (Host/Origin/token) and which client values are accepted;
 * :mod:`~cop_app.app.panels`: one ``populate_*_panel`` function per GUI folder;
 * :mod:`~cop_app.app.scene`: the 3-D view (trajectories, tube, λ_min colour, the quadrotor);
 * :mod:`~cop_app.app.controller`: the user's actions and where job results go (store, state);

@@ -1,4 +1,8 @@
-"""Who may drive the dashboard, and what a client may send it.
+"""Who may drive the dashboard, where it listens, and what a client may send it.
+
+**Listening.** :func:`check_bind` binds (and closes) a socket on the requested address before
+anything else starts: a port outside 0-65535, an address that is not this machine's, or a port
+in use (unless ``port_auto``) is a :class:`BindError` in well under a second.
 
 **Connections.** A browser lets any web page open a websocket to ``127.0.0.1``; without a check,
 any site the user visits could drive the dashboard (start jobs, read results). Every websocket
@@ -31,6 +35,7 @@ fails then).
 
 from __future__ import annotations
 
+import errno
 import hmac
 import ipaddress
 import logging
@@ -38,13 +43,15 @@ import math
 import socket
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
-import viser
 
 from cop_app.config import PresetError
+
+if TYPE_CHECKING:
+    import viser
 
 log = logging.getLogger(__name__)
 
@@ -161,9 +168,59 @@ def page_url(host: str, port: int, token: str | None = None) -> str:
     return f"http://{netloc}/?websocket=ws://{netloc}/?token={token}"
 
 
+# ---------------------------------------------------------------------------------------- listening
+class BindError(ValueError):
+    """The dashboard cannot listen on the requested address (one-line message naming --host/--port)."""
+
+
+def check_bind(host: str, port: int, *, port_auto: bool = False) -> int:
+    """Check that ``host:port`` can be listened on, by binding and closing a socket; returns the port.
+
+    Args:
+        host: an IP address or a name that resolves without DNS delay issues (``localhost``).
+        port: 1-65535; 0 picks a free port.
+        port_auto: if ``port`` is in use, return the next free port (up to 100 further) instead.
+
+    Raises:
+        BindError: port out of range, an address that does not resolve or is not on this machine,
+            a port in use (without ``port_auto``) or not permitted.
+    """
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise BindError(f"--port: {port!r} is outside the allowed range [1, 65535] (0: any free port)")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError, ValueError) as exc:
+        raise BindError(f"--host: {host!r} is not an address of this machine ({exc})") from None
+    family, _, _, _, address = infos[0]
+    for candidate in range(port, min(port + 101, 65536) if port_auto and port else port + 1):
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the web server does
+            sock.bind((address[0], candidate, *address[2:]))
+            sock.listen(1)
+            return sock.getsockname()[1] if candidate == 0 else candidate
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE and port_auto:
+                continue
+            if exc.errno == errno.EADDRINUSE:
+                raise BindError(
+                    f"--port: {candidate} is in use (another server?); choose another --port or add --port-auto"
+                ) from None
+            if exc.errno == errno.EADDRNOTAVAIL:
+                raise BindError(f"--host: {host!r} is not an address of this machine") from None
+            if exc.errno == errno.EACCES:
+                raise BindError(f"--port: {candidate} needs privileges; use a port above 1023") from None
+            raise BindError(f"--host/--port: cannot listen on {host}:{candidate}: {exc.strerror}") from None
+        finally:
+            sock.close()
+    raise BindError(f"--port: {port}-{min(port + 100, 65535)} are all in use")
+
+
 # ---------------------------------------------------------------------------------------- values
 def refuse_value(handle: Any, updates: Mapping[str, Any]) -> str | None:
     """Why a client's update of a GUI input is refused, or ``None`` (see the module docstring)."""
+    import viser
+
     if set(updates) != {"value"}:
         return f"only 'value' may be set by a client, got {sorted(map(str, updates))}"
     value, current = updates["value"], handle.value
@@ -242,6 +299,7 @@ def viser_internals(server: viser.ViserServer) -> _Internals:
     Raises:
         RuntimeError: viser changed and the guards cannot be installed (refuse to serve unguarded).
     """
+    import viser
     from viser import _messages
     from viser.infra import WebsockServer
 

@@ -21,12 +21,10 @@ page's own origin, optionally with a per-run token), and only then the workers a
 
 from __future__ import annotations
 
-import errno
 import ipaddress
 import logging
 import secrets
 import signal
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -34,7 +32,7 @@ from dataclasses import dataclass, field
 import viser
 
 from cop_app.app import panels
-from cop_app.app.access import AccessPolicy, install_guards, page_url
+from cop_app.app.access import AccessPolicy, BindError, check_bind, install_guards, page_url
 from cop_app.app.controller import Studio
 from cop_app.app.scene import SceneView
 
@@ -149,53 +147,6 @@ class Drawer:
                 client.add_notification("COP Studio: error", error, color="red", auto_close_seconds=20.0)
             except Exception:  # noqa: BLE001 - the client may just have left
                 pass
-
-
-class BindError(ValueError):
-    """The dashboard cannot listen on the requested address (one-line message naming --host/--port)."""
-
-
-def check_bind(host: str, port: int, *, port_auto: bool = False) -> int:
-    """Check that ``host:port`` can be listened on, by binding and closing a socket; returns the port.
-
-    Args:
-        host: an IP address or a name that resolves without DNS delay issues (``localhost``).
-        port: 1-65535; 0 picks a free port.
-        port_auto: if ``port`` is in use, return the next free port (up to 100 further) instead.
-
-    Raises:
-        BindError: port out of range, an address that does not resolve or is not on this machine,
-            a port in use (without ``port_auto``) or not permitted.
-    """
-    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-        raise BindError(f"--port: {port!r} is outside the allowed range [1, 65535] (0: any free port)")
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    except (socket.gaierror, UnicodeError, ValueError) as exc:
-        raise BindError(f"--host: {host!r} is not an address of this machine ({exc})") from None
-    family, _, _, _, address = infos[0]
-    for candidate in range(port, min(port + 101, 65536) if port_auto and port else port + 1):
-        sock = socket.socket(family, socket.SOCK_STREAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the web server does
-            sock.bind((address[0], candidate, *address[2:]))
-            sock.listen(1)
-            return sock.getsockname()[1] if candidate == 0 else candidate
-        except OSError as exc:
-            if exc.errno == errno.EADDRINUSE and port_auto:
-                continue
-            if exc.errno == errno.EADDRINUSE:
-                raise BindError(
-                    f"--port: {candidate} is in use (another server?); choose another --port or add --port-auto"
-                ) from None
-            if exc.errno == errno.EADDRNOTAVAIL:
-                raise BindError(f"--host: {host!r} is not an address of this machine") from None
-            if exc.errno == errno.EACCES:
-                raise BindError(f"--port: {candidate} needs privileges; use a port above 1023") from None
-            raise BindError(f"--host/--port: cannot listen on {host}:{candidate}: {exc.strerror}") from None
-        finally:
-            sock.close()
-    raise BindError(f"--port: {port}-{min(port + 100, 65535)} are all in use")
 
 
 def build_app(
