@@ -71,9 +71,28 @@ def _executor(workers: int):
 
 
 def _format_table(result, extra=()) -> str:
-    rows = [("stage", "status", "F_Pi", "F_Theta", "F_E2LOG", "U_SIS", "evals", "time s")]
+    rows = [
+        (
+            "stage",
+            "status",
+            "F_Pi",
+            "F_Theta",
+            "F_E2LOG",
+            "U_SIS",
+            "lag mm",
+            "box margin m",
+            "speed m/s",
+            "tilt deg",
+            "evals",
+            "time s",
+        )
+    ]
     for name, st in list(result.stages.items()) + list(extra):
-        r = st.result
+        r, env = st.result, st.result.envelope
+
+        def measured(key, fmt, scale=1.0, env=env):
+            return fmt.format(env[key] * scale) if key in env else "-"
+
         rows.append(
             (
                 name,
@@ -82,6 +101,10 @@ def _format_table(result, extra=()) -> str:
                 f"{r.F[1]:.5g}",
                 f"{r.F[2]:.5g}",
                 f"{result.u_sis(r.F):.4g}",
+                measured("tracking_error_max_m", "{:.1f}", 1e3),
+                measured("box_margin_m", "{:.3f}"),
+                measured("speed_max_m_s", "{:.2f}"),
+                measured("tilt_max_deg", "{:.1f}"),
                 str(r.evaluations),
                 f"{r.wall_time_s:.2f}",
             )
@@ -133,6 +156,13 @@ def cmd_plan(args) -> int:
     if result.from_store:
         print(f"answered from the store: {', '.join(result.from_store)}")
     print(_format_table(result, extra))
+    active = problem.envelope.active
+    limits = ", ".join(k if v is True else f"{k} = {v:g}" for k, v in active.items())
+    print("flight envelope: " + (limits if active else "off (paper-literal)"))
+    init = result.stages["init"].result
+    if not init.ok:
+        print(f"error: no feasible initial trajectory: {init.message}", file=sys.stderr)
+        return 1
     print(f"utopia F^O = {np.array2string(result.utopia, precision=5)}")
     print(f"nadir  F^N = {np.array2string(result.nadir, precision=5)}")
     print(

@@ -44,7 +44,7 @@ def data_dir(name: str) -> Path:
 PRESET_DIR = data_dir("presets")
 """Presets shipped with COP Studio (``presets/*.toml``)."""
 
-MODEL_VERSION = "cop-model-2"
+MODEL_VERSION = "cop-model-3"
 """Bumped whenever a change to the numerics changes results; part of every cache key."""
 
 
@@ -249,7 +249,19 @@ class PlanningOptions:
     )
     max_evals: int = _f(200, 1, 100000, "", "objective evaluations per optimisation")
     max_time_s: float = _f(60.0, 0.1, 86400.0, "s", "wall-time limit per optimisation")
-    precondition_max_evals: int = _f(60, 1, 100000, "", "evaluations of the rotor-limit preconditioning")
+    precondition_max_evals: int = _f(60, 1, 100000, "", "evaluations of the preconditioning")
+    precondition_start: str = _f(
+        "line",
+        doc="where preconditioning starts its projection: 'line' (the straight line, feasible; default) "
+        "or 'random' (the random way-points themselves, the paper's literal path)",
+        choices=("line", "random"),
+    )
+    precondition_method: str = _f(
+        "gradient",
+        doc="'gradient': precondition with SLSQP whatever optimizer the later stages use (default); "
+        "'same': with planning.optimizer (COBYLA then gets max(precondition_max_evals, 4 n) evaluations)",
+        choices=("gradient", "same"),
+    )
     point_max_evals: int = _f(
         40, 1, 100000, "", "evaluations of a new (w, rho) Pareto point (warm-started from the nearest point)"
     )

@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 import platformdirs
 
-from cop_app import observability
+from cop_app import envelope, observability
 from cop_app.bezier import DecisionLayout, PiecewiseBezier, control_points_from_waypoints
 from cop_app.config import MODEL_VERSION, Preset
 from cop_app.controller import NREF, lee_control
@@ -58,8 +58,11 @@ log = logging.getLogger(__name__)
 
 NZ = NX + 3
 """Closed-loop state: plant (13) + position integrator (3)."""
-N_CONSTRAINTS = 4
-"""Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m)."""
+N_CONSTRAINTS = 5
+"""Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m),
+flight-envelope KS aggregate (<= 0 feasible; :mod:`cop_app.envelope`)."""
+N_ENVELOPE = len(envelope.FAMILIES)
+"""Envelope output: the true (not smoothed) largest normalised term of each family, -1 when off."""
 
 
 DEFAULT_CFLAGS = "-O3 -march=native -fno-math-errno"
@@ -129,7 +132,8 @@ class FlightStructure:
             "casadi": ca.__version__,
             "vehicle": dataclasses.asdict(p.vehicle),
             "controller": dataclasses.asdict(p.controller),
-            "trajectory": {k: t[k] for k in ("duration_s", "pieces", "n_jc")},
+            "trajectory": {k: t[k] for k in ("duration_s", "pieces", "n_jc", "box_position_low", "box_position_high")},
+            "envelope": dataclasses.asdict(p.envelope),
             "integrator": dataclasses.asdict(p.integrator),
             "metrics": dataclasses.asdict(p.metrics),
             "constraints": [p.planning.rotor_margin, p.planning.constraint_sharpness],
@@ -155,7 +159,7 @@ def _numerics_source_hash() -> str:
     """Hash of the modules that shape the expression graph: a code change never reuses a stale library."""
     here = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for name in ("model.py", "controller.py", "bezier.py", "observability.py", "flight.py"):
+    for name in ("model.py", "controller.py", "bezier.py", "observability.py", "envelope.py", "flight.py"):
         h.update((here / name).read_bytes())
     return h.hexdigest()[:16]
 
@@ -194,6 +198,49 @@ def _stage_basis(s: FlightStructure) -> np.ndarray:
                 weights[j] = PiecewiseBezier(control_points=cp, duration_s=h).evaluate(tau, order)[:, 0]
             rows.append(weights)
     return np.vstack(rows)
+
+
+def _sample_basis(s: FlightStructure, local_s: np.ndarray) -> list[np.ndarray]:
+    """(d+1, len(local_s)) Bernstein weights of the position and its first three time derivatives
+    at local times ``local_s`` (s) of one piece."""
+    d, h = s.degree, s.preset.trajectory.duration_s / s.pieces
+    out = []
+    for order in range(4):
+        weights = np.empty((d + 1, local_s.size))
+        for j in range(d + 1):
+            cp = np.zeros((1, d + 1, 4))
+            cp[0, j, 0] = 1.0
+            weights[j] = PiecewiseBezier(control_points=cp, duration_s=h).evaluate(local_s, order)[:, 0]
+        out.append(weights)
+    return out
+
+
+def _reference_at_samples(s: FlightStructure, cp_pieces) -> list:
+    """(4, N+1) reference x, y, z, yaw and its first three derivatives at every sample t_k = k dt.
+
+    Linear in the control points (one constant basis per derivative order), so the envelope
+    constraints on the reference cost a few matrix products in the graph.
+    """
+    d, n = s.degree, s.pieces
+    h = s.preset.trajectory.duration_s / n
+    inner = _sample_basis(s, np.arange(s.steps_per_piece) * s.dt)
+    last = _sample_basis(s, np.array([h]))
+    out = []
+    for k in range(4):
+        cols = [ca.reshape(cp_pieces[:, i], 4, d + 1) @ ca.DM(inner[k]) for i in range(n)]
+        cols.append(ca.reshape(cp_pieces[:, n - 1], 4, d + 1) @ ca.DM(last[k]))
+        out.append(ca.horzcat(*cols))
+    return out
+
+
+def _envelope_rows(s: FlightStructure, Z_path, U_path, ref_samples, beta: float):
+    """Envelope constraint (KS aggregate, <= 0 feasible) and each family's true max (N_ENVELOPE,)."""
+    terms = envelope.symbolic_terms(s.preset, Z_path, U_path, *ref_samples)
+    if not terms:
+        return ca.MX(-1.0), ca.DM.ones(N_ENVELOPE, 1) * -1.0
+    stacked = ca.vertcat(*[row for rows in terms.values() for row in rows])
+    fam_max = [ca.mmax(ca.vertcat(*terms[f])) if f in terms else ca.MX(-1.0) for f in envelope.FAMILIES]
+    return _ks_max(stacked, beta), ca.vertcat(*fam_max)
 
 
 # ----------------------------------------------------------------------------- symbolic steps
@@ -317,6 +364,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     refs_all = _reference_function(s).map(n)(cp_pieces)  # (30, N): stage references of every step
     cp_last = cp_pieces[:, n - 1]
     ref_T = _final_reference(s, cp_last)  # the reference at t = T
+    ref_samples = _reference_at_samples(s, cp_pieces)  # envelope: reference and derivatives at t_k
     z0 = ca.vertcat(start[0:3], ca.DM.zeros(3, 1), ca.cos(start[3] / 2), 0, 0, ca.sin(start[3] / 2), ca.DM.zeros(6, 1))
 
     def nominal_flight():
@@ -365,7 +413,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     win_map = win.map("window_map", "serial", len(idx), [2], [0])
 
     def path_terms(Z_path, U_path):
-        """F_E2LOG, per-window lambda_min and the constraints g from a state/input path."""
+        """F_E2LOG, per-window lambda_min, the constraints g and the envelope maxima from a path."""
         W_sum, lam = win_map(Z_path[0:NX, idx], U_path[:, idx], ca.DM(p_nom))
         if block_only:
             W_O = ca.MX(NX + NP, NX + NP)
@@ -376,13 +424,17 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         g_lo = (u_min - U_path) / u_range + margin
         g_rotor = _ks_max(ca.vertcat(g_hi, g_lo), beta)
         g_end = Z_path[0:3, N] - target[0:3]
-        return observability.e2log_cost(W_O, p_nom, preset.metrics), lam, ca.vertcat(g_rotor, g_end)
+        g_env, env_max = _envelope_rows(s, Z_path, U_path, ref_samples, beta)
+        F_e2 = observability.e2log_cost(W_O, p_nom, preset.metrics)
+        return F_e2, lam, ca.vertcat(g_rotor, g_end, g_env), env_max
 
-    F_e2log, lam_windows, g = path_terms(Z_all, U_all)
+    F_e2log, lam_windows, g, env_max = path_terms(Z_all, U_all)
     F = ca.vertcat(F_pi, F_theta, F_e2log)
 
     fns = {}
-    fns["objectives"] = ca.Function("objectives", [dec, start, target], [F, g], ["dec", "start", "target"], ["F", "g"])
+    fns["objectives"] = ca.Function(
+        "objectives", [dec, start, target], [F, g, env_max], ["dec", "start", "target"], ["F", "g", "envelope"]
+    )
 
     # Exact Jacobian of (F, g) in two reverse sweeps. Only F_Pi and F_Theta depend on the
     # sensitivities: their 2 rows go backwards through the sensitivity recursion; F_E2LOG and the
@@ -404,7 +456,7 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     )
     Zq_all = ca.horzcat(z0, Zq)
     Uq_all = ca.horzcat(Uq, uT_plain(Zq[:, N - 1], ref_T))
-    F_e2log_q, _, g_q = path_terms(Zq_all, Uq_all)
+    F_e2log_q, _, g_q, _ = path_terms(Zq_all, Uq_all)
     plain_out = ca.vertcat(F_e2log_q, g_q)
     plain_part = ca.Function("plain_part", ins, [plain_out])
     J_plain = plain_part.reverse(1 + N_CONSTRAINTS)(dec, start, target, plain_out, ca.DM.eye(1 + N_CONSTRAINTS))[0]
@@ -412,9 +464,9 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     fns["nominal"] = ca.Function(
         "nominal",
         [dec, start, target],
-        [Z_all, U_all, REF_all, pi_n, th_n, lam_windows, F, g, S_all],
+        [Z_all, U_all, REF_all, pi_n, th_n, lam_windows, F, g, S_all, env_max],
         ["dec", "start", "target"],
-        ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S"],
+        ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S", "envelope"],
     )
 
     # Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight count.
@@ -523,9 +575,10 @@ class CompiledFlight:
     """Numerical access to the flight functions of one preset structure.
 
     Functions (all numpy in, numpy out):
-      * ``objectives(z, start, target) -> (F (3,), g (4,))``
-      * ``jacobian(z, start, target) -> (F, g, J (7, n_dec))``: exact d(F, g)/dz (two reverse sweeps)
-      * ``vjp(z, start, target, seeds (7, k)) -> (F, g, rows (k, n_dec))``: seeds^T d(F, g)/dz
+      * ``objectives(z, start, target) -> (F (3,), g (5,))``
+      * ``evaluate(z, start, target) -> (F, g, envelope (7,))``: also each envelope family's true max
+      * ``jacobian(z, start, target) -> (F, g, J (8, n_dec))``: exact d(F, g)/dz (two reverse sweeps)
+      * ``vjp(z, start, target, seeds (8, k)) -> (F, g, rows (k, n_dec))``: seeds^T d(F, g)/dz
       * ``nominal(z, start, target) -> dict`` of the nominal flight with sensitivities
       * ``perturbed(z, start, target, P (2, M)) -> dict`` Monte-Carlo flights (M = evaluation.flights)
       * ``flight(z, start, target, p) -> dict`` one flight at parameters p, full states
@@ -570,11 +623,16 @@ class CompiledFlight:
         return self.structure.n_dec
 
     def objectives(self, z, start, target) -> tuple[np.ndarray, np.ndarray]:
-        F, g = self._fns["objectives"](z, start, target)
-        return np.asarray(F).ravel(), np.asarray(g).ravel()
+        F, g, _ = self.evaluate(z, start, target)
+        return F, g
+
+    def evaluate(self, z, start, target) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F (3,), g (5,) and the largest normalised term of each envelope family (7,), -1 when off."""
+        F, g, env = self._fns["objectives"](z, start, target)
+        return np.asarray(F).ravel(), np.asarray(g).ravel(), np.asarray(env).ravel()
 
     def jacobian(self, z, start, target) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """F (3,), g (4,) and the exact Jacobian d(F, g)/dz (7, n_dec)."""
+        """F (3,), g (5,) and the exact Jacobian d(F, g)/dz (8, n_dec)."""
         Fs, Js = self._fns["jac_sens"](z, start, target)
         Fg, Jp = self._fns["jac_plain"](z, start, target)
         Fs, Fg = np.asarray(Fs).ravel(), np.asarray(Fg).ravel()
@@ -582,19 +640,23 @@ class CompiledFlight:
         return F, Fg[1:], np.vstack([np.asarray(Js), np.asarray(Jp)])
 
     def vjp(self, z, start, target, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """F (3,), g (4,) and seeds^T d(F, g)/dz for seed columns (7, k): rows (k, n_dec)."""
+        """F (3,), g (5,) and seeds^T d(F, g)/dz for seed columns (8, k): rows (k, n_dec)."""
         F, g, J = self.jacobian(z, start, target)
         return F, g, np.asarray(seeds, float).reshape(3 + N_CONSTRAINTS, -1).T @ J
 
     def nominal(self, z, start, target) -> dict[str, np.ndarray]:
         out = self._fns["nominal"](z, start, target)
-        names = ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S"]
+        names = ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S", "envelope"]
         res = {k: np.asarray(v) for k, v in zip(names, out, strict=True)}
-        for k in ("pi_norm", "theta_norm", "lambda_min", "F", "g"):
+        for k in ("pi_norm", "theta_norm", "lambda_min", "F", "g", "envelope"):
             res[k] = res[k].ravel()
         res["t"] = self.structure.times
         res["t_windows"] = np.arange(self.structure.n_windows) * self.preset.metrics.e2log_window_s
         return res
+
+    def envelope(self, z, start, target) -> dict[str, float]:
+        """Measured envelope of the nominal flight of z (:func:`cop_app.envelope.measure`)."""
+        return envelope.measure(self.preset, self.nominal(z, start, target), self.structure.curve(z, start, target))
 
     def perturbed(self, z, start, target, P: np.ndarray) -> dict[str, np.ndarray]:
         mean_err, max_err, u_peak, z_end = self._fns["perturbed"](z, start, target, P)

@@ -4,10 +4,13 @@ Problem, in the optimiser vector :math:`z = (a, \delta)` (interior way-points, e
 
 .. math::
     \min_z U(z) \quad \text{s.t.} \quad z \in \mathcal{A}, \quad
-    g_\text{rotor}(z) \le 0, \quad \|r(T) - P_T\|^2 \le \epsilon^2
+    g_\text{rotor}(z) \le 0, \quad \|r(T) - P_T\|^2 \le \epsilon^2, \quad g_\text{env}(z) \le 0
 
 ``g_rotor`` is the Kreisselmeier-Steinhauser aggregate of the squared-rotor-speed limits along the
-nominal closed loop (:mod:`cop_app.flight`); ε is ``trajectory.end_tolerance_m``.
+nominal closed loop (:mod:`cop_app.flight`); ε is ``trajectory.end_tolerance_m``; ``g_env`` the KS
+aggregate of the flight-envelope limits on the flight and its reference (:mod:`cop_app.envelope`).
+Feasibility is judged at the true limits: the rotor aggregate (an upper bound of the largest term),
+the end distance and each envelope family's largest term (not its smooth aggregate).
 
 Two methods:
 
@@ -32,19 +35,19 @@ from dataclasses import dataclass, field
 import nlopt
 import numpy as np
 
+from cop_app import envelope
 from cop_app import tchebycheff as tch
 from cop_app.flight import CompiledFlight
 
-OBJECTIVE_NAMES = ("F_Pi", "F_Theta", "F_E2LOG")
 FIRST_STEP = 0.05
 """Length of SLSQP's first step in scaled [0, 1] variables (sets the objective scale)."""
 SOLVER_BACKOFF = (2e-3, 0.9)
-"""What the solver is asked for, against what counts as feasible: the rotor aggregate must be below
--2e-3 (feasible: <= 0) and the end within 0.9 end_tolerance_m (feasible: within it). SQP iterates
+"""What the solver is asked for, against what counts as feasible: the rotor and envelope aggregates
+must be below -2e-3 (feasible: <= 0) and the end within 0.9 end_tolerance_m (feasible: within it). SQP iterates
 approach an active constraint from outside; without the back-off most of them missed the true
 limits by a few per cent (the end at 10.2-10.8 mm for 10 mm), so a run kept an early feasible
 iterate as its best for dozens of evaluations."""
-STATUS_OK = ("converged", "max_evals", "max_time")
+STATUS_OK = ("converged", "max_evals", "max_time", "roundoff_limited")
 """Statuses of a usable (feasible) result; others: infeasible, diverged, failed, cancelled."""
 
 
@@ -91,6 +94,8 @@ class OptimizationResult:
     optimizer: str
     message: str = ""
     history: dict[str, np.ndarray] = field(default_factory=dict)
+    envelope: dict[str, float] = field(default_factory=dict)
+    """Measured envelope of the best point's nominal flight (:func:`cop_app.envelope.measure`)."""
 
     @property
     def ok(self) -> bool:
@@ -110,11 +115,12 @@ class OptimizationResult:
             "optimizer": self.optimizer,
             "message": self.message,
             "history": dict(self.history),
+            "envelope": dict(self.envelope),
         }
 
     @classmethod
     def from_payload(cls, d: dict) -> OptimizationResult:
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
 
 class Cancelled(Exception):
@@ -139,8 +145,9 @@ class _Evaluator:
         self.solver_tol2 = (SOLVER_BACKOFF[1] * flight.preset.trajectory.end_tolerance_m) ** 2
         self.cancel, self.progress, self.label = cancel, progress, label
         self.rows: dict[str, list] = {
-            k: [] for k in ("U", "F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "end_error_m", "feasible", "z")
+            k: [] for k in ("U", "F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "end_error_m", "g_envelope", "feasible", "z")
         }
+        self.callback_error: BaseException | None = None
         self.evaluations = self.gradient_evaluations = 0
         self.best: tuple | None = None  # (feasible, -violation, -U) ordering via key
         self._key_vals = self._key_grad = None
@@ -154,39 +161,43 @@ class _Evaluator:
             # the first point (x0) is always evaluated, so even a cancelled run has a best point
             if self.cancel is not None and self.evaluations and self.cancel():
                 raise Cancelled()
-            F, g = self.flight.objectives(self.z_of(x), self.start, self.target)
+            F, g, env = self.flight.evaluate(self.z_of(x), self.start, self.target)
             self._vals = (F, g)
             self._key_vals = key
-            self._record(x, F, g)
+            self._record(x, F, g, env)
         return self._vals
 
     def gradients(self, x):
-        """(F, g, dF/dx (3, n), d g_rotor/dx (n,), d ||e||^2/dx (n,)) in scaled variables."""
+        """(F, g, dF/dx (3, n), d g_rotor/dx (n,), d ||e||^2/dx (n,), d g_env/dx (n,)), scaled variables."""
         key = x.tobytes()
         if self._key_grad != key:
             F, g = self.values(x)
             _, _, J = self.flight.jacobian(self.z_of(x), self.start, self.target)
             J = J * self.span  # chain rule to the scaled variables
-            self._grads = (F, g, J[0:3], J[3], 2.0 * g[1:4] @ J[4:7])
+            self._grads = (F, g, J[0:3], J[3], 2.0 * g[1:4] @ J[4:7], J[7])
             self._key_grad = key
             self.gradient_evaluations += 1
         return self._grads
 
     def constraint_values(self, g):
-        """Scaled constraints (rotor KS, end) <= 0 as the solver sees them (:data:`SOLVER_BACKOFF`)."""
-        return np.array([g[0] + SOLVER_BACKOFF[0], float(np.dot(g[1:4], g[1:4])) / self.solver_tol2 - 1.0])
+        """Scaled constraints (rotor KS, end, envelope KS) <= 0 as the solver sees them
+        (:data:`SOLVER_BACKOFF`)."""
+        end = float(np.dot(g[1:4], g[1:4])) / self.solver_tol2 - 1.0
+        return np.array([g[0] + SOLVER_BACKOFF[0], end, g[4] + SOLVER_BACKOFF[0]])
 
-    def _record(self, x, F, g):
+    def _record(self, x, F, g, env):
         self.evaluations += 1
-        finite = bool(np.all(np.isfinite(F)) and np.all(np.isfinite(g)))
+        finite = bool(np.all(np.isfinite(F)) and np.all(np.isfinite(g)) and np.all(np.isfinite(env)))
         U = self.goal.value(F, x) if finite else math.inf
         end = float(np.linalg.norm(g[1:4])) if finite else math.inf
         tol = math.sqrt(self.tol2)
-        violation = max(0.0, float(g[0]), end - tol) if finite else math.inf
-        # feasible: rotor KS <= 0 and the end within tolerance; both up to the solver's constraint
-        # tolerance (1e-6 on the KS value, 0.1 % of end_tolerance_m), documented in the README
-        feasible = bool(finite and g[0] <= 1e-6 and end <= tol * (1 + 1e-3))
-        for k, v in zip(self.rows, (U, *F, g[0], end), strict=False):
+        env_worst = float(np.max(env)) if finite else math.inf
+        violation = max(0.0, float(g[0]), end - tol, env_worst) if finite else math.inf
+        # feasible: rotor KS <= 0, the end within tolerance and every envelope family's largest term
+        # <= 0; up to the solver's constraint tolerance (1e-6 on the KS value and the normalised
+        # envelope terms, 0.1 % of end_tolerance_m), documented in the README
+        feasible = bool(finite and g[0] <= 1e-6 and end <= tol * (1 + 1e-3) and env_worst <= envelope.FEASIBILITY_TOL)
+        for k, v in zip(self.rows, (U, *F, g[0], end, g[4] if finite else math.inf), strict=False):
             self.rows[k].append(float(v))
         self.rows["feasible"].append(feasible)
         self.rows["z"].append(self.z_of(x))
@@ -236,7 +247,7 @@ def optimize(
         # SLSQP's first quasi-Newton step is the scaled gradient itself (identity Hessian): scale the
         # objective so that this step is FIRST_STEP of the box, not a leap far outside the
         # constraints (F_E2LOG grows without bound with aggressive flight).
-        _, _, dF0, _, _ = ev.gradients(x0)
+        _, _, dF0, _, _, _ = ev.gradients(x0)
         slope = (
             np.linalg.norm(dF0[goal.index])
             if goal.kind == "single"
@@ -251,7 +262,7 @@ def optimize(
         if epigraph:
             alpha = xe[n]
             if grad.size:
-                F, _, dF, _, _ = ev.gradients(x)
+                F, _, dF, _, _, _ = ev.gradients(x)
                 grad[:n] = aug @ dF
                 grad[n] = 1.0
             else:
@@ -265,7 +276,7 @@ def optimize(
             ev.values(x)
             return float(np.sum((x[: a.size] - a) ** 2))
         if grad.size:
-            F, _, dF, _, _ = ev.gradients(x)
+            F, _, dF, _, _, _ = ev.gradients(x)
             grad[:] = dF[goal.index] * obj_scale
         else:
             F, _ = ev.values(x)
@@ -275,10 +286,11 @@ def optimize(
     def constraints(result, xe, grad):
         x = xe[:n]
         if grad.size:
-            _, g, _, dg_rotor, dend = ev.gradients(x)
+            _, g, _, dg_rotor, dend, dg_env = ev.gradients(x)
             grad[:] = 0.0
             grad[0, :n] = dg_rotor
             grad[1, :n] = dend / ev.solver_tol2
+            grad[2, :n] = dg_env
         else:
             _, g = ev.values(x)
         c = ev.constraint_values(g)
@@ -287,7 +299,7 @@ def optimize(
     def tcheb_constraints(result, xe, grad):
         x, alpha = xe[:n], xe[n]
         if grad.size:
-            F, _, dF, _, _ = ev.gradients(x)
+            F, _, dF, _, _, _ = ev.gradients(x)
             grad[:] = 0.0
             grad[:, :n] = lam[:, None] * dF
             grad[:, n] = -1.0
@@ -304,11 +316,11 @@ def optimize(
         alpha0 = float(np.max(lam * (F0 - O))) + 1e-3
         lower, upper = np.append(lower, -1e3), np.append(upper, 1e3)
         xs = np.append(x0, alpha0)
-        opt.add_inequality_mconstraint(tcheb_constraints, np.full(3, 1e-8))
+        opt.add_inequality_mconstraint(_guarded(ev, tcheb_constraints), np.full(3, 1e-8))
     opt.set_lower_bounds(lower)
     opt.set_upper_bounds(upper)
-    opt.set_min_objective(objective)
-    opt.add_inequality_mconstraint(constraints, np.full(2, 1e-7))
+    opt.set_min_objective(_guarded(ev, objective))
+    opt.add_inequality_mconstraint(_guarded(ev, constraints), np.full(3, 1e-7))
     opt.set_maxeval(max_evals)
     opt.set_maxtime(max_time_s)
     opt.set_xtol_rel(xtol_rel)
@@ -334,17 +346,48 @@ def optimize(
     except Cancelled:
         status, message = "cancelled", "cancelled by the caller"
     except nlopt.RoundoffLimited:
-        message = "stopped: roundoff-limited (best point kept)"
-    except (RuntimeError, ValueError) as exc:  # NLopt's generic failure, e.g. a singular SLSQP step
-        message = f"NLopt stopped: {exc}"
+        status, message = "roundoff_limited", "stopped: roundoff-limited (best point kept)"
+    except BaseException as exc:
+        if ev.callback_error is not None:  # a defect in our own callbacks: surface it, never a status
+            raise ev.callback_error from None
+        if not isinstance(exc, RuntimeError):
+            raise
+        status, message = "failed", f"NLopt failed: {exc}"  # its generic failure, e.g. a singular SLSQP step
     return _result(ev, status, message, method, t0, x0)
+
+
+def _guarded(ev: _Evaluator, callback):
+    """A callback that records any exception other than :class:`Cancelled` before NLopt sees it.
+
+    NLopt turns an exception raised in a callback into a forced stop and re-raises a generic error;
+    keeping the original lets :func:`optimize` re-raise it, so a programming error in a callback is
+    never reported as a converged or failed optimisation.
+    """
+
+    def wrapped(*args):
+        try:
+            return callback(*args)
+        except Cancelled:
+            raise
+        except BaseException as exc:
+            ev.callback_error = exc
+            raise
+
+    return wrapped
 
 
 def _result(ev: _Evaluator, status, message, method, t0, x0) -> OptimizationResult:
     (feasible, _, _), x, F, g, U, violation = ev.best
+    measured: dict[str, float] = {}
+    if np.all(np.isfinite(F)):
+        measured = ev.flight.envelope(ev.z_of(x), ev.start, ev.target)
     if status not in ("cancelled", "diverged") and not feasible:
         status = "infeasible"
-        message = (message + "; " if message else "") + f"no feasible point found (violation {violation:.3g})"
+        broken = envelope.violations(ev.flight.preset, measured)
+        if g[0] > 1e-6:
+            broken.insert(0, f"rotor limits: KS aggregate {g[0]:.3g} > 0")
+        detail = "; ".join(broken) if broken else f"violation {violation:.3g}"
+        message = (message + "; " if message else "") + f"no feasible point found ({detail})"
     return OptimizationResult(
         status=status,
         z=ev.z_of(x),
@@ -358,4 +401,5 @@ def _result(ev: _Evaluator, status, message, method, t0, x0) -> OptimizationResu
         optimizer=method,
         message=message,
         history={k: np.asarray(v) for k, v in ev.rows.items()},  # per evaluation; "z": (evals, n_dec)
+        envelope=measured,
     )

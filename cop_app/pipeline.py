@@ -185,14 +185,50 @@ def run_stage(
     )
 
 
+def straight_line(preset: Preset, flight: CompiledFlight) -> np.ndarray:
+    """Optimiser vector of the straight line from start to target at constant speed (zero offset).
+
+    Interior way-points on the line, velocity (target - start) / T, higher derivatives zero: a
+    slow, smooth reference that the closed loop tracks closely, so it satisfies the flight envelope
+    of any sensible preset (the starting point of preconditioning).
+    """
+    s, t = flight.structure, preset.trajectory
+    start, target = np.asarray(t.start, float), t.resolved_target()
+    lo, hi = decision_bounds(flight)
+    line = np.zeros((s.pieces - 1, 4, t.n_jc))
+    for i in range(1, s.pieces):
+        line[i - 1, :, 0] = start + (target - start) * i / s.pieces
+    line[:, :, 1] = (target - start) / t.duration_s
+    return np.clip(np.append(line.ravel(), np.zeros(3)), lo, hi)
+
+
 def precondition(preset: Preset, *, method: str | None = None, progress=None, cancel=None) -> StageResult:
-    """Stage 1: random way-points projected onto the rotor-limit and end-on-target constraints."""
+    """Stage 1: the seeded random way-points projected onto every constraint (paper Sec. III-C).
+
+    The projection minimises the scaled distance to the random way-points subject to the rotor
+    limits, the end-on-target condition and the flight envelope, starting from the straight line
+    (:func:`straight_line`, feasible for sensible presets) rather than from the random point
+    (``planning.precondition_start = "line"``, default): a wild random trajectory (way-points
+    anywhere in the box) is far outside the envelope, and SQP from a feasible start stays feasible
+    while it moves toward it. ``"random"`` starts from the random point (the paper's path). The result is a_INIT, or an
+    ``infeasible`` status whose message names the violated constraint and its margin.
+
+    ``planning.precondition_method = "gradient"`` (default) uses SLSQP whatever ``planning.optimizer``
+    the later stages use; ``"same"`` uses that optimizer, and COBYLA then gets at least 4 n
+    evaluations (its starting simplex alone takes n + 1).
+    """
     flight = get_flight(preset)
     z_rand, x_rand = initial_guess(preset, flight)
     limits = _limits(preset, method)
-    limits["max_evals"] = preset.planning.precondition_max_evals
+    p = preset.planning
+    limits["max_evals"] = p.precondition_max_evals
+    if p.precondition_method == "gradient":
+        limits["method"] = "gradient"
+    elif limits["method"] == "cobyla":
+        limits["max_evals"] = max(p.precondition_max_evals, 4 * flight.n_dec)
     goal = Goal("feasibility", anchor=tuple(x_rand[:-3]))
-    return run_stage(preset.to_dict(), "init", goal, z_rand, limits, progress, cancel)
+    z0 = straight_line(preset, flight) if p.precondition_start == "line" else z_rand
+    return run_stage(preset.to_dict(), "init", goal, z0, limits, progress, cancel)
 
 
 def plan(
@@ -227,7 +263,9 @@ def plan(
 
     def finish(stage: StageResult) -> StageResult:
         done[stage.name] = stage
-        if store is not None and stage.result.status != "cancelled":  # a cancelled stage is redone next time
+        # a cancelled stage is redone next time; an infeasible a_INIT ends the run and is not kept
+        keep = stage.result.status != "cancelled" and (stage.name != "init" or stage.result.ok)
+        if store is not None and keep:
             store.put_stage(key, stage.name, stage.to_payload())
         if progress is not None:
             progress(stage.name, -1, stage.result.U)  # -1: stage finished
@@ -237,6 +275,20 @@ def plan(
         finish(precondition(problem, progress=progress, cancel=cancel))
     init = done["init"]
     z_init = init.z
+    if not init.result.ok:  # nothing to optimise from: report why, store nothing
+        nan = np.full(3, np.nan)
+        return PlanResult(
+            preset=problem,
+            problem_key=key,
+            target=problem.trajectory.resolved_target(),
+            stages=done,
+            utopia=nan,
+            nadir=nan,
+            payoff=np.full((3, 3), np.nan),
+            cop_accepted=False,
+            wall_time_s=time.perf_counter() - t0,
+            from_store=from_store,
+        )
 
     todo = [n for n in SINGLE_STAGES if n not in done]
     goals = {n: Goal("single", index=i) for i, n in enumerate(SINGLE_STAGES)}
@@ -313,6 +365,7 @@ def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
         z=z,
         F=F,
         g=g,
+        envelope=flight.envelope(z, result.start, result.target),
         U=float(h["U"][k]),
         message=f"posterior filter: iterate {k + 1} of {len(h['U'])} (run stopped: {res.message})",
     )

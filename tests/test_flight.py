@@ -30,7 +30,7 @@ from cop_app.controller import lee_control
 from cop_app.flight import NZ, CompiledFlight, FlightStructure, _closed_loop, get_flight
 from cop_app.model import NP, NU, NX, hover_input
 
-SEEDS_ALL = np.eye(7)
+SEEDS_ALL = np.eye(8)
 """Unit seeds of the 7 outputs (F_Pi, F_Theta, F_E2LOG, g_rotor, g_end x, y, z)."""
 
 
@@ -221,8 +221,8 @@ def test_pi_and_theta_match_finite_differences_of_whole_flights(demo_flight, dem
 
 # ----------------------------------------------------------------------------- 3. gradients vs FD
 def _vjp_jacobian(flight: CompiledFlight, z, start, target) -> np.ndarray:
-    """(7, n_dec) d(F, g)/dz from the vector-Jacobian product with unit seeds, 3 columns per call."""
-    rows = [flight.vjp(z, start, target, SEEDS_ALL[:, i : i + 3])[2] for i in range(0, 7, 3)]
+    """(8, n_dec) d(F, g)/dz from the vector-Jacobian product with unit seeds, 3 columns per call."""
+    rows = [flight.vjp(z, start, target, SEEDS_ALL[:, i : i + 3])[2] for i in range(0, 8, 3)]
     return np.vstack(rows)
 
 
@@ -238,7 +238,7 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
     start, target = _ends(demo_preset)
     F0, g0 = demo_flight.objectives(z, start, target)
     J = _vjp_jacobian(demo_flight, z, start, target)
-    assert J.shape == (7, s.n_dec)
+    assert J.shape == (8, s.n_dec)
 
     h = 1e-4
     fd = np.empty_like(J)
@@ -248,7 +248,7 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
         Fp, gp = demo_flight.objectives(z + e, start, target)
         Fm, gm = demo_flight.objectives(z - e, start, target)
         fd[:, i] = (np.concatenate([Fp, gp]) - np.concatenate([Fm, gm])) / (2 * h)
-    names = ["F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "g_end_x", "g_end_y", "g_end_z"]
+    names = ["F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "g_end_x", "g_end_y", "g_end_z", "g_envelope"]
     for k, name in enumerate(names):
         assert np.linalg.norm(J[k]) > 0, f"{name}: zero gradient"
         err = np.linalg.norm(J[k] - fd[k]) / np.linalg.norm(J[k])
@@ -257,7 +257,7 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
     # the vjp's own F, g are the objectives'; a mixed seed is the same combination of rows. The
     # constraints come from the plain flight there and from the sensitivity flight here: the same
     # arithmetic in another order, so the end offsets (r(T) - target, r ~ 1 m) agree to a few ulp of 1 m
-    w = np.random.default_rng(7).normal(size=(7, 2))
+    w = np.random.default_rng(7).normal(size=(8, 2))
     F, g, rows = demo_flight.vjp(z, start, target, w)
     np.testing.assert_allclose(F, F0, rtol=1e-14)
     np.testing.assert_allclose(g, g0, rtol=1e-13, atol=1e-14)
@@ -321,7 +321,7 @@ def test_hover_trajectory_stays_exactly_at_hover(demo_flight, demo_preset, start
     np.testing.assert_allclose(Z[:, 0], reference.initial_state(start), atol=1e-15)
     assert np.max(np.abs(Z - Z[:, :1])) < 1e-12
     np.testing.assert_allclose(nom["U"], np.tile(hover_input(demo_preset.vehicle)[:, None], Z.shape[1]), rtol=1e-12)
-    np.testing.assert_allclose(nom["g"][1:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(nom["g"][1:4], 0.0, atol=1e-12)
     assert abs(nom["F"][2]) < 1e-9
     fl = demo_flight.flight(z, start, start, demo_preset.vehicle.p_nominal)
     assert np.max(np.abs(fl["Z"] - Z[:, :1])) < 1e-12

@@ -19,7 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
-from cop_app import pipeline
+from cop_app import envelope, pipeline
 from cop_app import tchebycheff as tch
 from cop_app.config import load_preset
 from cop_app.flight import get_flight
@@ -305,16 +305,18 @@ def test_optimize_reports_an_unreachable_target_as_infeasible(demo_preset, fligh
 
     Thrust is at most f_max = 4 kf u_max = 24.0 N, so the horizontal acceleration is at most
     sqrt((f_max/m)^2 - g^2) = 32.1 m/s^2; from rest the vehicle covers at most a T^2 / 2 = 577 m < 1000 m.
-    The admissible box is widened so the target is admissible (the box is not part of the compiled
-    structure: the demo's library serves this problem).
+    The admissible box is widened so the target is admissible and the flight envelope is off, so
+    that the rotor limits alone decide (the box and the envelope are part of the compiled structure:
+    this problem builds its own library).
     """
     v = demo_preset.vehicle
     a_max = math.sqrt((4 * v.kf * v.u_max / v.mass_kg) ** 2 - v.gravity_m_s2**2)
     assert a_max * demo_preset.trajectory.duration_s**2 / 2 < 1000.0
     far = demo_preset.with_changes(
-        trajectory={"box_position_high": [1100.0, 3.0, 2.0, 3.14159], "target": [1000.0, 0.0, 0.5, 0.0]}
+        trajectory={"box_position_high": [1100.0, 3.0, 2.0, 3.14159], "target": [1000.0, 0.0, 0.5, 0.0]},
+        envelope={k: False for k in envelope.LIMIT_KEY.values()},
     )
-    assert get_flight(far) is flight
+    flight = get_flight(far)
     z0, _ = pipeline.initial_guess(far, flight)
     start = np.asarray(far.trajectory.start, float)
     result = optimize(flight, Goal("single", index=0), z0, start, far.trajectory.resolved_target(), max_evals=20)
