@@ -181,3 +181,58 @@ def test_paper_literal_preset_switches_every_limit_off():
     p = load_preset("paper-literal")
     assert p.envelope.active == {}
     assert p.planning.precondition_start == "random" and p.planning.precondition_method == "same"
+
+
+def _check_exported_stages(preset_name: str, **planning) -> None:
+    """Every stage of a plan, exported as a sampled CSV (100 Hz): the flight inside the box to 1 cm and
+    within e_max (+ 0.1 %) of its reference, at every row of the file."""
+    from cop_app import export
+
+    preset = load_preset(preset_name)
+    if planning:
+        preset = preset.with_changes(planning=planning)
+    result = pipeline.plan(preset)
+    assert result.stages["init"].result.ok, result.stages["init"].result.message
+    lo = np.asarray(preset.trajectory.box_position_low[:3])
+    hi = np.asarray(preset.trajectory.box_position_high[:3])
+    e_max = preset.envelope.tracking_error_max_m
+    cols = export.SAMPLED_COLUMNS
+    flight_xyz = [cols.index(c) for c in ("x_m", "y_m", "z_m")]
+    ref_xyz = [cols.index(c) for c in ("x_d_m", "y_d_m", "z_d_m")]
+    for name, st in result.stages.items():
+        assert st.result.ok, (name, st.result.message)
+        table, _ = export.sampled_table(result.preset, st.z, result.start, result.target)
+        r, r_d = table[:, flight_xyz], table[:, ref_xyz]
+        assert np.all(r >= lo - 0.01) and np.all(r <= hi + 0.01), f"{preset_name} {name}: flight leaves the box"
+        assert np.all(r_d >= lo - 0.01) and np.all(r_d <= hi + 0.01), f"{preset_name} {name}: reference leaves the box"
+        lag = np.linalg.norm(r - r_d, axis=1).max()
+        assert lag <= e_max * 1.001, f"{preset_name} {name}: lags its reference by {lag:.3f} m > {e_max} m"
+
+
+def test_every_demo_stage_exports_a_flight_inside_the_box_and_near_its_reference():
+    _check_exported_stages("demo", max_evals=40)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset_name", ["aggressive", "paper"])
+def test_every_stage_exports_a_flight_inside_the_box_and_near_its_reference(preset_name):
+    _check_exported_stages(preset_name, max_evals=40)
+
+
+def test_an_error_in_an_optimiser_callback_surfaces_instead_of_a_status(demo, monkeypatch):
+    """A programming error inside an NLopt callback must not end as 'converged' (or any status)."""
+    preset, flight = demo
+    start, target = _ends(preset)
+    z0 = pipeline.straight_line(preset, flight)
+    calls = {"n": 0}
+    real = flight.jacobian
+
+    def broken(*args):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise ValueError("a defect in a callback")
+        return real(*args)
+
+    monkeypatch.setattr(flight, "jacobian", broken)
+    with pytest.raises(ValueError, match="a defect in a callback"):
+        optimize(flight, Goal("single", index=0), z0, start, target, max_evals=20)
