@@ -14,6 +14,7 @@ RK4 (dt = 10 ms) against DOP853 (rtol 1e-10, atol 1e-12), relative error of F_Pi
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import subprocess
@@ -357,7 +358,9 @@ def test_second_instance_loads_the_cached_library(demo_flight, demo_preset):
 
 
 def _plant_cache(directory, libraries: dict, old_key: str, new_key: str, victim: str, content) -> dict:
-    """Copy every library into a fresh cache under ``new_key``, ``content(bytes)`` for the victim.
+    """Copy every library with its checksum sidecar into a fresh cache under ``new_key``,
+    ``content(bytes)`` for the victim, whose sidecar is the checksum *of the planted bytes*: the
+    checksum check passes, so the case reaches the loader (``casadi.external``) and its fallback.
 
     The structure key may depend on the build flags, so the copies are renamed to the key the
     loader will look for. Returns the planted paths by function name.
@@ -366,7 +369,9 @@ def _plant_cache(directory, libraries: dict, old_key: str, new_key: str, victim:
     for name, path in libraries.items():
         data = path.read_bytes()
         planted[name] = directory / path.name.replace(old_key, new_key)
-        planted[name].write_bytes(content(data) if name == victim else data)
+        written = content(data) if name == victim else data
+        planted[name].write_bytes(written)
+        planted[name].with_suffix(".sha256").write_text(hashlib.sha256(written).hexdigest())
     return planted
 
 
@@ -436,7 +441,10 @@ _TRUNCATED_SCRIPT = textwrap.dedent(
     key = FlightStructure(preset).structure_key()
     for name, path in good.items():
         data = path.read_bytes()
-        (fresh / path.name.replace(build.key, key)).write_bytes(data[: len(data) // 2] if name == victim else data)
+        copy = fresh / path.name.replace(build.key, key)
+        copy.write_bytes(data[: len(data) // 2] if name == victim else data)
+        # every sidecar as built: the victim's no longer matches its truncated bytes
+        copy.with_suffix(".sha256").write_text(path.with_suffix(".sha256").read_text())
     first = CompiledFlight(preset).build
     assert first.libraries[victim] == fresh / good[victim].name.replace(build.key, key), first.libraries
     print(first.mode, CompiledFlight(preset).build.mode, flush=True)
@@ -445,7 +453,9 @@ _TRUNCATED_SCRIPT = textwrap.dedent(
 
 
 def test_truncated_cached_library_is_rebuilt_not_crashing(demo_flight, tmp_path):
-    """A half-length copy of a valid library (ELF header intact) in a fresh cache is rebuilt.
+    """A half-length copy of a valid library (ELF header intact) in a fresh cache, beside the
+    sidecar written when it was built, is rebuilt: the checksum check catches it before ``dlopen``
+    (loading it would kill the process with SIGBUS: measured for 33-99 % truncations).
 
     Everything runs in a new interpreter, so that a crash of the loader fails this test, not the
     session; it copies the libraries its own code loads from the session cache (built by
@@ -460,11 +470,7 @@ def test_truncated_cached_library_is_rebuilt_not_crashing(demo_flight, tmp_path)
         timeout=600,
         check=False,
     )
-    if proc.returncode == -signal.SIGBUS:
-        pytest.xfail(
-            "known bug: CompiledFlight dlopens a cached library unchecked; a truncated ELF file kills the "
-            "process with SIGBUS (measured for 33-99 % truncations of every library) instead of being rebuilt"
-        )
+    assert proc.returncode != -signal.SIGBUS, "a truncated library was loaded unchecked (SIGBUS)"
     assert proc.returncode == 0, f"return code {proc.returncode}: {proc.stderr[-2000:]}"
     assert proc.stdout.split() == ["compiled-built", "compiled-cached"], proc.stdout + proc.stderr
 
