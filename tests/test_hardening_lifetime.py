@@ -96,15 +96,22 @@ CAMPAIGN_PARENT = textwrap.dedent(
     from cop_app import campaign
     ctx = multiprocessing.get_context("spawn")
     ex = ProcessPoolExecutor(2, mp_context=ctx, initializer=campaign._init_worker, initargs=(ctx.Queue(),))
+    # both workers past their initializer (it runs before a worker's first task; the import of the
+    # numerics before it can take many seconds on a loaded machine)
+    list(ex.map(time.sleep, [1.0] * 4))
     futures = [ex.submit(time.sleep, 600) for _ in range(2)]
+    print("ready", flush=True)
     time.sleep(600)
     """
 )
 
 
 def test_campaign_workers_die_with_a_sigkilled_parent():
-    proc = subprocess.Popen([sys.executable, "-c", CAMPAIGN_PARENT], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CAMPAIGN_PARENT], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
         children = _wait_for_descendants(proc, 3)  # 2 workers and the queue's resource tracker
         _kill_and_check_orphans(proc, children)
     finally:
