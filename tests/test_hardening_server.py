@@ -116,6 +116,7 @@ def test_client_values_are_checked_against_the_input_declaration():
         box = server.gui.add_checkbox("on", False)
         button = server.gui.add_button("go")
         assert refuse_value(slider, {"value": 0.25}) is None
+        assert refuse_value(slider, {"value": 1.0 + 1e-12}) is None  # float noise at the end of the range
         for bad in (math.nan, math.inf, -0.1, 1.5, "0.5", None, True):
             assert refuse_value(slider, {"value": bad}) is not None, bad
         assert refuse_value(slider, {"min": -10.0}) is not None  # only "value" may come from a client

@@ -278,7 +278,10 @@ def _refuse_number(value: Any, lo: Any, hi: Any) -> str | None:
         return f"expected a number, got {type(value).__name__}"
     if not math.isfinite(value):
         return f"{value!r} is not a finite number"
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
+    # a browser's float arithmetic may land a hair outside the declared range: not a refusal
+    span = abs(hi - lo) if lo is not None and hi is not None and math.isfinite(hi - lo) else 1.0
+    tol = 1e-9 * max(1.0, span)
+    if (lo is not None and value < lo - tol) or (hi is not None and value > hi + tol):
         return f"{value!r} is outside [{lo}, {hi}]"
     return None
 
