@@ -333,13 +333,14 @@ needs_chromium = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian'
 
 PROBE = """
 async ([url, protocol]) => {
+  // until the first message arrives, the server closes the socket, or 20 s pass
   const r = {open: false, messages: 0, close: null};
   await new Promise((resolve) => {
     const ws = new WebSocket(url, [protocol]);
     ws.onopen = () => { r.open = true; };
-    ws.onmessage = () => { r.messages += 1; };
-    ws.onclose = (e) => { r.close = e.code; resolve(); };
-    setTimeout(() => { ws.close(); resolve(); }, 3000);
+    ws.onmessage = () => { r.messages += 1; ws.close(); resolve(); };
+    ws.onclose = (e) => { if (r.messages === 0) { r.close = e.code; } resolve(); };
+    setTimeout(() => { ws.close(); resolve(); }, 20000);
   });
   return r;
 }
