@@ -437,3 +437,37 @@ def test_browser_token_url_works_and_the_plain_url_is_refused(chromium, token_ap
     assert _connected(with_token, 60), "the printed URL (with the token) must connect"
     plain.close()
     with_token.close()
+
+
+def test_serve_token_flag_prints_a_url_whose_token_is_required(tmp_path):
+    import re
+    import signal
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cop_app.cli", "serve", "--port", "0", "--token", "--workers", "1"]
+        + ["--store", str(tmp_path / "s.sqlite")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = ""
+        deadline = time.monotonic() + 60
+        while "COP Studio: open" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, proc.stderr.read()
+        match = re.search(r"http://127\.0\.0\.1:(\d+)/\?websocket=ws://127\.0\.0\.1:\1/\?token=([\w-]{20,})", line)
+        assert match, line
+        port, token = int(match.group(1)), match.group(2)
+        own = f"http://127.0.0.1:{port}"
+        with raw_client(port, origin=own) as ws:
+            assert received(ws) == (0, 1008)
+        with raw_client(port, origin=own, path=f"/?token={token}") as ws:
+            n, code = received(ws, 2.0)
+        assert code is None and n > 0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
