@@ -231,3 +231,27 @@ def test_truncated_ekf_library_is_rebuilt_not_loaded(tmp_path, monkeypatch):
     third = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600)
     assert third.returncode == 0 and third.stdout.strip() == "compiled-built", (third.returncode, third.stderr)
     assert libs[0].read_bytes() != data[: len(data) // 3]
+
+
+@pytest.mark.slow  # a demo plan and two points: about 30 s on 2 busy cores
+def test_dashboard_worker_answers_an_identical_point_from_the_stored_points(tmp_path):
+    """The dashboard's point job (``workers.run_point``) reuses a stored identical point: no second row."""
+    import numpy as np
+
+    from cop_app.app import workers
+    from cop_app.store import ResultStore
+
+    problem = pipeline.problem_for(load_preset("demo"))
+    with ResultStore(tmp_path / "s.sqlite") as store:
+        plan = pipeline.plan(problem, store=store)
+        stages = {n: s.to_payload() for n, s in plan.stages.items()}
+        kw = {"cancel": lambda: False, "emit": lambda message: None}
+        first = workers.run_point(problem.to_dict(), stages, [], (0.2, 0.3, 0.5), 1e-3, **kw)
+        assert first["point_id"] is None and first["status"] not in ("error", "cancelled")
+        point_id = store.add_point(plan.problem_key, first["stage"])  # what the controller does
+        stored = store.list_points(plan.problem_key)
+        again = workers.run_point(problem.to_dict(), stages, stored, (0.2, 0.3, 0.5), 1e-3, **kw)
+        assert again["point_id"] == point_id
+        np.testing.assert_array_equal(again["stage"]["result"]["z"], first["stage"]["result"]["z"])
+        other = workers.run_point(problem.to_dict(), stages, stored, (0.2, 0.3, 0.5), 2e-3, **kw)
+        assert other["point_id"] is None  # another rho is another point
