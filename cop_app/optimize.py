@@ -53,7 +53,8 @@ class Goal:
     """What to minimise: one objective, a Tchebycheff utility, or the distance to an anchor point.
 
     ``kind``: ``"single"`` (``index`` of F), ``"tchebycheff"`` (``weights``, ``utopia``, ``nadir``,
-    ``rho``, ``normalised``), ``"feasibility"`` (squared scaled distance to ``anchor``: used by
+    ``rho``, ``normalised``), ``"achievement"`` (the same with the aspiration levels ``reference`` in
+    place of the utopia and signed differences: :func:`cop_app.front.achievement`), ``"feasibility"`` (squared scaled distance to ``anchor``: used by
     preconditioning to project a random trajectory onto the constraints).
     """
 
@@ -65,6 +66,7 @@ class Goal:
     rho: float = 1e-4
     normalised: bool = False
     anchor: tuple[float, ...] | None = None
+    reference: tuple[float, ...] | None = None
 
     def value(self, F: np.ndarray, x: np.ndarray | None = None) -> float:
         """U at objective values F (and scaled variables x for the feasibility goal)."""
@@ -72,6 +74,10 @@ class Goal:
             return float(F[self.index])
         if self.kind == "tchebycheff":
             return tch.tchebycheff(F, self.utopia, self.nadir, self.weights, self.rho, self.normalised)
+        if self.kind == "achievement":
+            from cop_app.front import achievement
+
+            return achievement(F, self.reference, self.utopia, self.nadir, self.weights, self.rho, self.normalised)
         return float(np.sum((x[: len(self.anchor)] - np.asarray(self.anchor)) ** 2))
 
 
@@ -220,7 +226,7 @@ def optimize(
     x0 = np.clip((np.asarray(z0, float) - lo) / (hi - lo), 0.0, 1.0)
     ev = _Evaluator(flight, start, target, goal, lo, hi, cancel, progress, label)
     n = x0.size
-    epigraph = method == "gradient" and goal.kind == "tchebycheff"
+    epigraph = method == "gradient" and goal.kind in ("tchebycheff", "achievement")
     if method not in ("gradient", "cobyla"):
         raise ValueError(f"optimizer: {method!r} is not allowed; expected 'gradient' or 'cobyla'")
 
@@ -230,7 +236,7 @@ def optimize(
 
     lam = tch.scales(goal.weights, goal.utopia, goal.nadir)
     aug = goal.rho * tch.augmentation(goal.utopia, goal.nadir, goal.normalised)
-    O = np.asarray(goal.utopia)
+    O = np.asarray(goal.reference if goal.kind == "achievement" else goal.utopia)  # signed: the epigraph form
     obj_scale = 1.0
     if method == "gradient" and goal.kind != "feasibility":
         # SLSQP's first quasi-Newton step is the scaled gradient itself (identity Hessian): scale the
