@@ -71,7 +71,15 @@ class Studio:
         warm_up: start the workers right away and load the compiled flight in them.
     """
 
-    def __init__(self, preset: str = "demo", *, workers: int = 2, store: str | None = None, warm_up: bool = True):
+    def __init__(
+        self,
+        preset: str = "demo",
+        *,
+        workers: int = 2,
+        store: str | None = None,
+        warm_up: bool = True,
+        front_sweep: bool = False,  # front (issue 13): the background sweep of the Pareto front after a plan
+    ):
         self.store = ResultStore(store)
         self._listeners: list[Listener] = []
         self._listeners_lock = threading.Lock()
@@ -83,6 +91,9 @@ class Studio:
             self._warm_timer = threading.Timer(WARM_UP_DELAY_S, self._warm_up, args=(workers,))
             self._warm_timer.daemon = True
             self._warm_timer.start()
+        from cop_app.app.front_sweep import FrontNavigator  # front (issue 13)
+
+        self.front = FrontNavigator(self, sweep=front_sweep, delay_s=WARM_UP_DELAY_S if warm_up else 0.0)  # front
 
     def _warm_up(self, workers: int) -> None:
         """Start the pool's processes and load the compiled flight in each (no job waits for it).
@@ -245,6 +256,7 @@ class Studio:
             self.state.weights = simplex_rescale(self.state.weights, index, value)
             weights, auto = self.state.weights, self.state.auto_compute and self.state.plan is not None
         self.notify("weights")
+        self.front.on_weights(weights)  # front (issue 13): show the nearest computed point at once
         if auto:
             self.request_point(debounce_s=AUTO_DEBOUNCE_S)
         return weights
@@ -534,7 +546,7 @@ class Studio:
         )
         return True
 
-    def cancel(self, kinds: Iterable[str] | None = ("plan", "point", "evaluation", "trajectory")) -> list[str]:
+    def cancel(self, kinds: Iterable[str] | None = ("plan", "point", "evaluation", "trajectory", "sweep")) -> list[str]:
         """Cooperative cancel of the running jobs and drop of the waiting requests."""
         hit = self.jobs.cancel(None if kinds is None else tuple(kinds))
         with self.state.lock:

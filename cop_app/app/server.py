@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import viser
 
-from cop_app.app import panels
+from cop_app.app import front_panel, panels
 from cop_app.app.controller import Studio
 from cop_app.app.scene import SceneView
 
@@ -150,7 +150,7 @@ def build_app(
             "can run jobs on this machine",
             host,
         )
-    studio = Studio(preset, workers=workers, store=store)
+    studio = Studio(preset, workers=workers, store=store, front_sweep=True)  # front: sweep after a plan
     server = viser.ViserServer(host=host, port=port, label="COP Studio", verbose=False)
     server.gui.configure_theme(
         show_share_button=False, control_width="large", brand_color=(31, 119, 180), titlebar_content=None
@@ -172,6 +172,7 @@ def build_app(
     with tabs.add_tab("Pareto"):
         panel_list.append(panels.populate_weights_panel(server, state, studio))
         panel_list.append(panels.populate_points_panel(server, state, studio))
+        panel_list.append(front_panel.populate_front_panel(server, state, studio))  # front (issue 13)
     with tabs.add_tab("View"):
         panel_list.append(panels.populate_animation_panel(server, state, studio, scene))
         panel_list.append(panels.populate_layers_panel(server, state, studio, scene))
@@ -183,9 +184,10 @@ def build_app(
     studio.subscribe(fast.invalidate)  # changes from now on are drawn (the thread starts below)
     fast.draw_all()  # before the plots panel: a new browser gets the controls ahead of plotly.js (3.5 MB)
     plots_panel = panels.populate_plots_panel(server, state, studio)
-    slow = Drawer("plots", [plots_panel], server, studio)
+    front_plots = front_panel.populate_front_plots(server, studio, plots_panel.handles["panel"])  # front
+    slow = Drawer("plots", [plots_panel, front_plots], server, studio)
     studio.subscribe(slow.invalidate)
-    slow.invalidate(set(plots_panel.parts))
+    slow.invalidate(set(plots_panel.parts) | set(front_plots.parts))
     for drawer in (fast, slow):
         drawer.start()
     scene.start()
@@ -193,7 +195,7 @@ def build_app(
         server=server,
         studio=studio,
         scene=scene,
-        panels={p.name: p for p in [*panel_list, plots_panel]},
+        panels={p.name: p for p in [*panel_list, plots_panel, front_plots]},
         port=server.get_port(),
         host=host,
         _drawers=[fast, slow],
