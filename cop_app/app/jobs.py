@@ -450,6 +450,8 @@ class JobManager:
                 if spec is None:
                     if item.key not in sweep.status.lost:
                         sweep.status.delivered.append(item.key)
+                elif self._sweep is sweep and self._foreground_busy_locked(sweep.preempted_by):
+                    sweep.items.appendleft(item)  # a user request came while it was built: it goes first
                 elif self._sweep is sweep and not self._closed:
                     job = self._start_locked("sweep", spec)
                     if job is not None:
