@@ -539,3 +539,95 @@ class FrontNavigator:
             kind="front-evaluation",
         )
         return len(items)
+
+
+def run_headless(
+    plan: PlanResult,
+    store,
+    *,
+    step: float = front.DEFAULT_STEP,
+    rho: float | None = None,
+    workers: int = 2,
+    evaluate: bool = False,
+    progress: Callable[[SweepStatus, float], None] | None = None,
+    poll_s: float = 0.2,
+) -> tuple[list[front.FrontPoint], SweepStatus]:
+    """``cop-app front``: the dashboard's sweep on a fresh worker pool, blocking until it is done.
+
+    Points already in ``store`` are answered from it (a killed run resumes where it stopped).
+    With ``evaluate``, every feasible point then gets its tracking and estimation evaluation
+    (stored as ``eval-point-<id>`` blobs, as the dashboard does), whose medians go into the front.
+
+    Args:
+        progress: ``progress(status, hypervolume)`` every ``poll_s`` while it runs, and at the end.
+
+    Returns:
+        (every computed point of the problem, the sweep's final status).
+    """
+    key = plan.problem_key
+    jobs = JobManager(workers)
+    try:
+        sweep = FrontSweep(jobs, store)
+        status = sweep.start(plan, weights=pipeline.COP_WEIGHTS, rho=rho, step=step)
+
+        def report() -> SweepStatus:
+            snap = jobs.sweep_status()
+            if progress is not None:
+                pts = computed_front(plan.stages, store.list_points(key))
+                progress(snap, front.front_hypervolume(pts, plan.utopia, plan.nadir))
+            return snap
+
+        while jobs.is_busy("sweep"):
+            report()
+            time.sleep(poll_s)
+        status = report()
+        if sweep.errors:
+            log.warning("front sweep: %s", "; ".join(sweep.errors))
+        if evaluate:
+            _evaluate_stored(jobs, plan, store, progress=progress, poll_s=poll_s)
+            status = jobs.last_sweep if status is None else status
+    finally:
+        jobs.shutdown()
+    evaluations = {}
+    for name in store.list_blobs(key, "eval-"):
+        payload = store.get_blob(key, name)
+        if payload is not None:
+            evaluations[name[len("eval-") :]] = payload
+    return computed_front(plan.stages, store.list_points(key), evaluations), status
+
+
+def _evaluate_stored(jobs: JobManager, plan: PlanResult, store, *, progress=None, poll_s: float = 0.2) -> None:
+    """Evaluate every feasible stored point without an ``eval-`` blob, two at a time, as a sweep."""
+    key = plan.problem_key
+    have = set(store.list_blobs(key, "eval-"))
+    todo = [
+        p
+        for p in store.list_points(key)
+        if f"eval-point-{p['id']}" not in have and p["result"]["status"] in front.FEASIBLE_STATUSES
+    ]
+    problem_dict = plan.preset.to_dict()
+
+    def item(p: dict) -> SweepItem:
+        name = f"point-{p['id']}"
+
+        def put(result: dict) -> None:
+            for n, payload in result.get("evaluations", {}).items():
+                store.put_blob(key, f"eval-{n}", payload)
+
+        return SweepItem(
+            name,
+            lambda: JobSpec(
+                worker_fns.run_evaluations,
+                (problem_dict, {name: np.asarray(p["result"]["z"])}),
+                label=f"evaluate {name}",
+                on_done=put,
+            ),
+        )
+
+    status = jobs.start_sweep([item(p) for p in todo], label=f"evaluation of {len(todo)} points")
+    while jobs.is_busy("sweep"):
+        if progress is not None:
+            progress(jobs.sweep_status(), float("nan"))
+        time.sleep(poll_s)
+    if progress is not None:
+        progress(status, float("nan"))
