@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 REFERENCE_DEBOUNCE_S = 0.6
 """An aspiration slider computes the reference point once it rested this long."""
+NEAREST_INTERVAL_S = 0.25
+"""While a weight slider moves, the nearest computed point is re-selected at most this often."""
 
 
 def stage_points(plan_stages: dict[str, StageResult]) -> list[front.FrontPoint]:
@@ -263,6 +265,9 @@ class FrontNavigator:
         self._swept_for: tuple | None = None
         self._meta: dict[str, dict[int, dict]] = {}
         self._lock = threading.RLock()
+        self._last_nearest = -1e9
+        self._pending_weights: tuple | None = None
+        self._nearest_timer: threading.Timer | None = None
         self.sweep = FrontSweep(studio.jobs, studio.store, on_point=self._on_point)
         studio.subscribe(self._on_change)
         if delay_s > 0:
@@ -381,22 +386,53 @@ class FrontNavigator:
 
     # ------------------------------------------------------------------ instant slider
     def on_weights(self, weights) -> str | None:
-        """A weight slider moved: select the nearest computed point at once (marked), reorder the sweep.
+        """A weight slider moved: select the nearest computed point (marked), reorder the sweep.
 
-        The exact point follows from the studio's debounced ``request_point`` (latest wins).
-        Returns the name shown, or ``None`` (nothing computed yet).
+        The first move of a drag shows its nearest point at once; later moves within
+        :data:`NEAREST_INTERVAL_S` are coalesced into one trailing update (latest wins), so a drag
+        redraws the scene and plots a few times a second, not once per slider step. The exact point
+        follows from the studio's debounced ``request_point``. Returns the name shown now, or ``None``.
         """
         t0 = time.perf_counter()
+        with self.studio.state.lock:
+            if self.studio.state.plan is None:
+                return None
+        self.sweep.prioritise(weights)
+        now = time.monotonic()
+        with self._lock:
+            self._pending_weights = tuple(weights)
+            wait = self._last_nearest + NEAREST_INTERVAL_S - now
+            if wait > 0:
+                if self._nearest_timer is None:
+                    self._nearest_timer = threading.Timer(wait, self._trailing_nearest)
+                    self._nearest_timer.daemon = True
+                    self._nearest_timer.start()
+                return None
+            self._last_nearest = now
+        name = self._show_nearest(tuple(weights))
+        self.nearest_lookup_s = time.perf_counter() - t0
+        return name
+
+    def _trailing_nearest(self) -> None:
+        with self._lock:
+            self._nearest_timer = None
+            weights = self._pending_weights
+            self._last_nearest = time.monotonic()
+        if weights is not None:
+            self._show_nearest(weights)
+
+    def _show_nearest(self, weights) -> str | None:
         s = self.studio.state
         with s.lock:
-            if s.plan is None:
-                return None
             rho = s.rho
+            if not front.same_weights(s.weights, weights):
+                return None  # the slider moved on (or an exact point was requested) meanwhile
         best = front.nearest_point([p for p in self.points() if p.reference is None], weights, rho)
-        self.sweep.prioritise(weights)
         if best is None:
             return None
         with s.lock:
+            if not front.same_weights(s.weights, weights):
+                return None
             changed = s.selected != best.name
             s.selected, s.selected_by_user = best.name, True
             self.nearest = {
@@ -405,8 +441,9 @@ class FrontNavigator:
                 "requested": tuple(weights),
                 "at": time.monotonic(),
             }
-        self.nearest_lookup_s = time.perf_counter() - t0
-        self.studio.notify("front", *(("selection", "scene", "plots", "points") if changed else ()))
+        # light: the 3-D scene and the status line follow at once; the plots and tables (plotly
+        # figures re-rendered in the browser) follow with the exact point, so a drag stays fluid
+        self.studio.notify("front", *(("scene", "status") if changed else ()))
         return best.name
 
     def clear_nearest(self) -> None:

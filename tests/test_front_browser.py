@@ -1,0 +1,175 @@
+"""The live front in a real headless Chromium (Playwright, Debian's /usr/bin/chromium; VISER-NOTES).
+
+One server (demo preset, a fresh store, nothing planned) for the module: Plan is the only click
+before the scatter fills with the sweep's points; a weight-slider drag shows the nearest computed
+point at once; the front CSV downloads. A failing test leaves a screenshot in ``test-artifacts/``.
+"""
+
+from __future__ import annotations
+
+import re
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from cop_app import front
+from cop_app.app.measure import CHROMIUM_ARGS
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium (apt install chromium)"
+    ),
+]
+
+PLOTTED_POINTS_JS = """() => Array.from(document.querySelectorAll('.js-plotly-plot'))
+    .map(gd => (gd.data || []).filter(t => t.type === 'scatter' || t.type === undefined)
+        .reduce((n, t) => n + (t.x ? t.x.length : 0), 0))"""
+
+
+def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    from cop_app.app.server import build_app
+
+    app = build_app("demo", port=0, workers=2, store=str(tmp_path_factory.mktemp("front-dash") / "store.sqlite"))
+    app.studio.set_auto_compute(False)
+    yield app
+    app.stop()
+
+
+@pytest.fixture(scope="module")
+def page(app, request):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            tempfile.mkdtemp(prefix="cop-chromium-"),
+            executable_path=str(CHROMIUM),
+            args=CHROMIUM_ARGS,
+            headless=True,
+            viewport={"width": 1600, "height": 1000},
+            accept_downloads=True,
+        )
+        page = context.new_page()
+        page.set_default_timeout(30_000)
+        page.goto(app.url)
+        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
+        yield page
+        context.close()
+
+
+@pytest.fixture(autouse=True)
+def screenshot_on_failure(request, page):
+    failed_before = request.session.testsfailed
+    yield
+    if request.session.testsfailed > failed_before:
+        ARTIFACTS.mkdir(exist_ok=True)
+        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", request.node.name)
+        try:
+            page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def tab(page, name: str) -> None:
+    page.get_by_role("tab", name=name, exact=True).first.click()
+
+
+def test_after_plan_the_scatter_fills_with_the_sweeps_points_without_any_click(page, app):
+    tab(page, "Plan")
+    page.get_by_role("button", name="Plan", exact=True).click()  # the only click
+    wait_for(lambda: app.studio.state.plan is not None, 600, "the demo plan")
+    n_stage_points = 5  # pi, theta, e2log, sis, cop in the scatter (init is not a Pareto point)
+    wait_for(lambda: app.studio.jobs.last_sweep is not None, 30, "the sweep to start")
+    # the scatter in the browser grows while the sweep runs, not only at its end
+    seen = set()
+    deadline = time.monotonic() + 300
+    while app.studio.jobs.is_busy("sweep") and time.monotonic() < deadline:
+        seen.add(max(page.evaluate(PLOTTED_POINTS_JS) or [0]))
+        time.sleep(0.2)
+    assert app.studio.jobs.wait_idle(300)
+    status = app.studio.jobs.sweep_status()
+    assert status.state == "done" and len(status.delivered) == 15
+    n_swept = len([p for p in app.studio.front.points() if p.origin == "sweep"])
+    assert n_swept == 14
+    page.wait_for_function(f"() => Math.max(...({PLOTTED_POINTS_JS})()) >= {n_stage_points + n_swept}", timeout=30_000)
+    assert len({n for n in seen if n_stage_points < n < n_stage_points + n_swept}) >= 1, seen  # streamed in
+    tab(page, "Pareto")
+    page.get_by_text(re.compile(r"Sweep \(done\): 15 / 15")).first.wait_for()
+    page.get_by_text(re.compile(r"Hypervolume \d\.\d{4}")).first.wait_for()
+    tab(page, "Front")
+    page.locator(".js-plotly-plot:visible").filter(has_text="F_E2LOG").first.wait_for()  # parallel coordinates
+
+
+def test_a_slider_drag_shows_a_computed_point_immediately(page, app):
+    assert app.studio.state.plan is not None and app.studio.jobs.wait_idle(300)
+    tab(page, "View")
+    pause = page.get_by_role("button", name="Pause", exact=True)
+    if pause.count():
+        pause.first.click()  # software WebGL slows every browser event down while the quadrotor flies
+    app.studio.set_auto_compute(True)
+    seen: list[tuple[float, str | None]] = []
+    original = app.studio.set_weight
+
+    def timed(index, value):
+        t0 = time.perf_counter()
+        out = original(index, value)
+        seen.append((time.perf_counter() - t0, app.studio.state.selected))
+        return out
+
+    app.studio.set_weight = timed
+    try:
+        tab(page, "Pareto")
+        before = set(app.studio.state.points)
+        slider_id = page.locator("label", has_text="w_Π").first.get_attribute("for")
+        thumb = page.locator(f"[id='{slider_id}'] [role=slider]").bounding_box()
+        track = page.locator(f"[id='{slider_id}']").bounding_box()
+        y = thumb["y"] + thumb["height"] / 2
+        page.mouse.move(thumb["x"] + thumb["width"] / 2, y)
+        page.mouse.down()
+        page.mouse.move(track["x"] + 0.62 * track["width"], y, steps=15)
+        t_release = time.perf_counter()
+        page.mouse.up()
+        # the nearest computed point, marked as such with its own w, shows before the exact one exists
+        page.get_by_text("nearest computed point").first.wait_for(timeout=10_000)
+        shown_after_s = time.perf_counter() - t_release
+        assert seen and not (set(app.studio.state.points) - before)
+        assert max(s for s, _ in seen) < 0.2, seen  # server: the lookup and selection per update
+        name = app.studio.front.nearest["name"]
+        label = "Point " + name.split("-")[1] if name.startswith("point-") else None
+        if label:
+            assert label in page.get_by_role("combobox", name="Trajectory").input_value()
+        # then the exact point, computed once the slider rests, replaces it
+        wait_for(lambda: set(app.studio.state.points) - before, 120, "the exact point")
+        assert app.studio.jobs.wait_idle(120)
+        new = sorted(set(app.studio.state.points) - before)
+        assert len(new) == 1 and app.studio.state.selected == new[0]
+        page.get_by_text("nearest computed point").first.wait_for(state="detached", timeout=15_000)
+        print(f"nearest point visible {shown_after_s:.2f} s after the mouse was released")
+    finally:
+        app.studio.set_weight = original
+        app.studio.set_auto_compute(False)
+
+
+def test_front_csv_download(page, app):
+    tab(page, "Pareto")
+    with page.expect_download(timeout=30_000) as info:
+        page.get_by_role("button", name="Download front CSV", exact=True).click()
+    table = front.read_front_csv(Path(info.value.path()).read_text())
+    assert table.problem_key == app.studio.state.problem_key
+    assert len([p for p in table.points if p.origin == "sweep"]) == 14
+    assert all(p.feasible == (p.status in front.FEASIBLE_STATUSES) for p in table.points)
