@@ -27,9 +27,9 @@ pytestmark = [
     ),
 ]
 
-PLOTTED_POINTS_JS = """() => Array.from(document.querySelectorAll('.js-plotly-plot'))
-    .map(gd => (gd.data || []).filter(t => t.type === 'scatter' || t.type === undefined)
-        .reduce((n, t) => n + (t.x ? t.x.length : 0), 0))"""
+PLOTTED_POINTS_JS = """() => Math.max(0, ...Array.from(document.querySelectorAll('.js-plotly-plot'))
+    .map(gd => new Set((gd.data || []).map(t => t.name).filter(n => /^Point \\d+$/.test(n || ''))).size))"""
+"""The most user points ("Point <id>" traces) that one plotly figure in the page draws."""
 
 
 def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
@@ -93,21 +93,20 @@ def test_after_plan_the_scatter_fills_with_the_sweeps_points_without_any_click(p
     tab(page, "Plan")
     page.get_by_role("button", name="Plan", exact=True).click()  # the only click
     wait_for(lambda: app.studio.state.plan is not None, 600, "the demo plan")
-    n_stage_points = 5  # pi, theta, e2log, sis, cop in the scatter (init is not a Pareto point)
     wait_for(lambda: app.studio.jobs.last_sweep is not None, 30, "the sweep to start")
     # the scatter in the browser grows while the sweep runs, not only at its end
     seen = set()
     deadline = time.monotonic() + 300
     while app.studio.jobs.is_busy("sweep") and time.monotonic() < deadline:
-        seen.add(max(page.evaluate(PLOTTED_POINTS_JS) or [0]))
+        seen.add(page.evaluate(PLOTTED_POINTS_JS))
         time.sleep(0.2)
     assert app.studio.jobs.wait_idle(300)
     status = app.studio.jobs.sweep_status()
     assert status.state == "done" and len(status.delivered) == 15
     n_swept = len([p for p in app.studio.front.points() if p.origin == "sweep"])
     assert n_swept == 14
-    page.wait_for_function(f"() => Math.max(...({PLOTTED_POINTS_JS})()) >= {n_stage_points + n_swept}", timeout=30_000)
-    assert len({n for n in seen if n_stage_points < n < n_stage_points + n_swept}) >= 1, seen  # streamed in
+    page.wait_for_function(f"() => ({PLOTTED_POINTS_JS})() >= {n_swept}", timeout=30_000)
+    assert {n for n in seen if 0 < n < n_swept}, seen  # streamed in while the sweep ran
     tab(page, "Pareto")
     page.get_by_text(re.compile(r"Sweep \(done\): 15 / 15")).first.wait_for()
     page.get_by_text(re.compile(r"Hypervolume \d\.\d{4}")).first.wait_for()
@@ -173,3 +172,27 @@ def test_front_csv_download(page, app):
     assert table.problem_key == app.studio.state.problem_key
     assert len([p for p in table.points if p.origin == "sweep"]) == 14
     assert all(p.feasible == (p.status in front.FEASIBLE_STATUSES) for p in table.points)
+
+
+def test_reference_point_mode_from_the_aspiration_sliders(page, app):
+    assert app.studio.jobs.wait_idle(300)
+    plan = app.studio.state.plan
+    tab(page, "Pareto")
+    page.get_by_role("combobox", name="Navigate by").click()
+    page.get_by_role("option", name="Reference point (aspiration levels)", exact=True).click()
+    page.get_by_text("q F_E2LOG [-]").first.wait_for()
+    sliders = app.panels["front"].handles["aspiration"]
+    for i, s in enumerate(sliders):  # between utopia and nadir, in the objective's own units
+        assert (s.min, s.max) == pytest.approx(tuple(sorted((plan.utopia[i], plan.nadir[i]))))
+    before = set(app.studio.state.points)
+    q_e2log = float(0.8 * plan.utopia[2] + 0.2 * plan.nadir[2])
+    slider_id = page.locator("label", has_text="q F_E2LOG").first.get_attribute("for")
+    box = page.locator(f"[id='{slider_id}']").locator("xpath=..").locator("input.mantine-NumberInput-input")
+    box.fill(f"{q_e2log:.0f}")
+    box.press("Enter")
+    wait_for(lambda: set(app.studio.state.points) - before, 120, "the reference point")
+    assert app.studio.jobs.wait_idle(120)
+    (name,) = sorted(set(app.studio.state.points) - before)
+    ref = next(p for p in app.studio.front.points() if p.name == name)
+    assert ref.origin == "reference" and ref.reference[2] == pytest.approx(q_e2log, abs=sliders[2].step)
+    assert app.studio.state.selected == name
