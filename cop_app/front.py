@@ -46,6 +46,7 @@ import numpy as np
 
 from cop_app import tchebycheff as tch
 from cop_app.config import PresetError
+from cop_app.optimize import STATUS_OK
 
 DEFAULT_STEP = 0.25
 """Grid step of the default sweep: 15 weight vectors."""
@@ -57,7 +58,7 @@ HV_REFERENCE = 1.1
 """Reference point of the hypervolume in normalised objectives (nadir = 1), each coordinate."""
 WEIGHT_TOL = 1e-6
 """Two weight vectors closer than this (max norm) are the same grid point."""
-FEASIBLE_STATUSES = ("converged", "max_evals", "max_time")
+FEASIBLE_STATUSES = STATUS_OK
 """Optimiser statuses of a usable point (:data:`cop_app.optimize.STATUS_OK`)."""
 
 
@@ -111,6 +112,8 @@ class FrontPoint:
         reference: (3,) aspiration levels of a reference-point point.
         message: the optimiser's message (names the violated constraint of an infeasible point).
         medians: evaluation medians by column name (``tracking_median_m@0.01``, ...), when evaluated.
+        envelope: the measured flight envelope of its nominal flight (``OptimizationResult.envelope``:
+            ``tracking_error_max_m``, ``box_margin_m``, ``speed_max_m_s``, ...; empty for old results).
     """
 
     name: str
@@ -124,6 +127,7 @@ class FrontPoint:
     reference: tuple[float, ...] | None = None
     message: str = ""
     medians: dict[str, float] = field(default_factory=dict)
+    envelope: dict[str, float] = field(default_factory=dict)
 
     @property
     def feasible(self) -> bool:
@@ -150,6 +154,7 @@ def point_from_payload(payload: dict, name: str | None = None) -> FrontPoint:
         origin=origin,
         reference=None if ref is None else tuple(float(v) for v in ref),
         message=str(res.get("message", "")),
+        envelope={str(k): float(v) for k, v in (res.get("envelope") or {}).items()},
     )
 
 
@@ -322,7 +327,9 @@ CSV_COLUMNS = (
     "feasible",
     "message",
 )
-"""Fixed columns of the front CSV; evaluation medians follow (``tracking_median_m@<level>``, ...)."""
+"""Fixed columns of the front CSV; the measured envelope (``env_<key>``) and the evaluation medians
+(``tracking_median_m@<level>``, ...) follow."""
+ENVELOPE_PREFIX = "env_"
 
 
 def _cell(x) -> str:
@@ -338,6 +345,7 @@ def _cell(x) -> str:
 def write_front_csv(points: Sequence[FrontPoint], *, problem_key: str = "", utopia=None, nadir=None) -> str:
     """The front as CSV text (floats in full precision; empty cell = not applicable / not evaluated)."""
     median_cols = sorted({k for p in points for k in p.medians})
+    env_cols = sorted({k for p in points for k in p.envelope})
     buf = io.StringIO()
     buf.write(f"# COP Studio front; problem {problem_key}\n")
     if utopia is not None:
@@ -349,7 +357,7 @@ def write_front_csv(points: Sequence[FrontPoint], *, problem_key: str = "", utop
             f"# hypervolume {front_hypervolume(points, utopia, nadir)!r} (normalised, reference {HV_REFERENCE})\n"
         )
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow([*CSV_COLUMNS, *median_cols])
+    w.writerow([*CSV_COLUMNS, *(ENVELOPE_PREFIX + k for k in env_cols), *median_cols])
     for p in points:
         weights = p.weights if p.weights is not None else (None, None, None)
         ref = p.reference if p.reference is not None else (None, None, None)
@@ -366,7 +374,7 @@ def write_front_csv(points: Sequence[FrontPoint], *, problem_key: str = "", utop
             p.feasible,
             p.message,
         ]
-        row += [p.medians.get(k) for k in median_cols]
+        row += [p.envelope.get(k) for k in env_cols] + [p.medians.get(k) for k in median_cols]
         w.writerow([_cell(v) for v in row])
     return buf.getvalue()
 
@@ -409,7 +417,15 @@ def read_front_csv(text: str) -> FrontTable:
         try:
             w = [num(row[c]) for c in ("w_Pi", "w_Theta", "w_E2LOG")]
             ref = [num(row[c]) for c in ("ref_F_Pi", "ref_F_Theta", "ref_F_E2LOG")]
-            medians = {k: (math.nan if v == "" else float(v)) for k, v in row.items() if k not in CSV_COLUMNS}
+            extra = {k: v for k, v in row.items() if k not in CSV_COLUMNS}
+            medians = {
+                k: (math.nan if v == "" else float(v)) for k, v in extra.items() if not k.startswith(ENVELOPE_PREFIX)
+            }
+            env = {
+                k[len(ENVELOPE_PREFIX) :]: float(v)
+                for k, v in extra.items()
+                if k.startswith(ENVELOPE_PREFIX) and v != ""
+            }
             points.append(
                 FrontPoint(
                     name=row["name"],
@@ -423,6 +439,7 @@ def read_front_csv(text: str) -> FrontTable:
                     reference=None if ref[0] is None else tuple(ref),
                     message=row["message"],
                     medians=medians,
+                    envelope=env,
                 )
             )
         except (KeyError, ValueError, TypeError) as exc:

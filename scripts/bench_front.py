@@ -33,6 +33,7 @@ def bench_preset(name: str, workers: int, bench_store: Path) -> dict:
     from cop_app.app.jobs import JobManager, JobSpec
     from cop_app.app.workers import warmup
     from cop_app.config import load_preset
+    from cop_app.front import FEASIBLE_STATUSES
     from cop_app.store import ResultStore
 
     preset = load_preset(name)
@@ -82,7 +83,7 @@ def bench_preset(name: str, workers: int, bench_store: Path) -> dict:
         "grid_points": status.total,
         "delivered": len(status.delivered),
         "computed": len(points),
-        "feasible": sum(p["result"]["status"] in ("converged", "max_evals", "max_time") for p in points),
+        "feasible": sum(p["result"]["status"] in FEASIBLE_STATUSES for p in points),
         "point_wall_s_median": statistics.median(point_s) if point_s else float("nan"),
         "point_wall_s_max": max(point_s) if point_s else float("nan"),
         "slider_nearest_s_median": statistics.median(lookups),

@@ -193,6 +193,7 @@ def test_front_csv_round_trips():
             origin="sweep",
             message="tilt_max_deg: 51.2 deg > 45 deg, with a comma",
             medians={"tracking_median_m@0.01": 0.0054, "kf_rel_std_median": 0.012, "km_rel_std_median": math.nan},
+            envelope={"tilt_max_deg": 51.2, "box_margin_m": -0.01},
         ),
         front.FrontPoint(
             "point-9",
@@ -227,6 +228,7 @@ def test_front_csv_round_trips():
             b.message,
         )
         assert a.feasible == b.feasible
+        assert a.envelope == b.envelope
         for k, v in a.medians.items():
             assert (math.isnan(v) and math.isnan(b.medians[k])) or v == b.medians[k]
     assert "feasible" in text.splitlines()[4] and ",0," in text.splitlines()[6]  # infeasible marked 0

@@ -12,9 +12,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cop_app import front
+from cop_app.app.controller import AUTO_DEBOUNCE_S
 from cop_app.app.measure import CHROMIUM_ARGS
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -127,7 +129,7 @@ def test_a_slider_drag_shows_a_computed_point_immediately(page, app):
     def timed(index, value):
         t0 = time.perf_counter()
         out = original(index, value)
-        seen.append((time.perf_counter() - t0, app.studio.state.selected))
+        seen.append((time.perf_counter() - t0, t0))
         return out
 
     app.studio.set_weight = timed
@@ -152,13 +154,22 @@ def test_a_slider_drag_shows_a_computed_point_immediately(page, app):
         label = "Point " + name.split("-")[1] if name.startswith("point-") else None
         if label:
             assert label in page.get_by_role("combobox", name="Trajectory").input_value()
-        # then the exact point, computed once the slider rests, replaces it
+        # then the exact point, computed once the slider rests, replaces it (latest wins: one
+        # computation per pause longer than the debounce in the stream of slider updates)
         wait_for(lambda: set(app.studio.state.points) - before, 120, "the exact point")
         assert app.studio.jobs.wait_idle(120)
-        new = sorted(set(app.studio.state.points) - before)
-        assert len(new) == 1 and app.studio.state.selected == new[0]
+        new = sorted(set(app.studio.state.points) - before, key=lambda n: int(n.split("-")[1]))
+        starts = [t for _, t in seen]
+        pauses = sum(b - a > AUTO_DEBOUNCE_S for a, b in zip(starts, starts[1:], strict=False))
+        assert 1 <= len(new) <= 1 + pauses, (len(new), np.diff(starts))
+        final = app.studio.state.points[new[-1]]
+        assert app.studio.state.selected == new[-1]
+        np.testing.assert_allclose(final.weights, app.studio.state.weights)
         page.get_by_text("nearest computed point").first.wait_for(state="detached", timeout=15_000)
-        print(f"nearest point visible {shown_after_s:.2f} s after the mouse was released")
+        print(
+            f"nearest point visible {shown_after_s:.2f} s after the mouse was released; "
+            f"{len(seen)} slider updates, set_weight max {1e3 * max(d for d, _ in seen):.1f} ms"
+        )
     finally:
         app.studio.set_weight = original
         app.studio.set_auto_compute(False)

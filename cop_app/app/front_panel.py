@@ -192,7 +192,12 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
 
 
 def populate_front_plots(server: viser.ViserServer, studio, window) -> Panel:
-    """The *Front* tab of the plots window: parallel coordinates and the hypervolume history."""
+    """The *Front* tab of the plots window: parallel coordinates and the hypervolume history.
+
+    Redrawn on new points and selections, not on the nearest-point preview of a slider drag
+    (part ``"front"``): re-rendering plotly figures in the browser during a drag delays its input
+    events.
+    """
     nav = studio.front
     with window.add_tab("Front"):
         note = server.gui.add_markdown("")
@@ -223,7 +228,7 @@ def populate_front_plots(server: viser.ViserServer, studio, window) -> Panel:
 
     return Panel(
         "front-plots",
-        frozenset({"front", "points", "selection", "problem", "plots"}),
+        frozenset({"points", "selection", "problem", "plots"}),
         draw,
         {
             "parcoords": parcoords,

@@ -66,6 +66,7 @@ def _stage_point(name: str, st: StageResult, weights, rho) -> front.FrontPoint:
         point_id=st.point_id,
         origin="stage",
         message=r.message,
+        envelope=dict(r.envelope),
     )
 
 
