@@ -9,7 +9,12 @@ For each preset:
 3. **sweep**: the default 15-point sweep (step 1/4, ρ = the preset's) on that pool, timed from its
    start to its last point in the store (SIS answers one grid point; 14 are computed);
 4. **nearest point**: ``Studio.set_weight`` on the swept store (the slider callback: simplex
-   rescale, the nearest computed point looked up and selected, the sweep reordered), 60 moves.
+   rescale, the nearest computed point looked up and selected, the listeners told), 30 moves
+   0.3 s apart (closer moves are coalesced by ``NEAREST_INTERVAL_S``); the first includes reading
+   the points' details from the store.
+
+Workers run at ``jobs.WORKER_NICE``: on a machine shared with other work they get a smaller
+share of the cores than the server (the figures print the 1-minute load average).
 
 Prints one line per figure and, with ``--json FILE``, writes them.
 """
@@ -67,11 +72,12 @@ def bench_preset(name: str, workers: int, bench_store: Path) -> dict:
     try:
         studio.set_auto_compute(False)
         lookups = []
-        for k in range(60):
+        for k in range(30):  # 0.3 s apart: each move looks up and selects (no throttling)
             value = 0.05 + 0.9 * ((k * 0.37) % 1.0)
             t0 = time.perf_counter()
             studio.set_weight(k % 3, value)
             lookups.append(time.perf_counter() - t0)
+            time.sleep(0.3)
         n_known = len(studio.front.points())
     finally:
         studio.close()

@@ -85,6 +85,9 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
             initial_value=_density_label(nav.step if nav.auto else None),
             hint="weight grid swept in the background after a plan (a user request pre-empts it)",
         )
+        resume = server.gui.add_button(
+            "Sweep now", hint="(re)start the sweep, e.g. after Cancel: computed points are kept"
+        )
         mode = server.gui.add_dropdown("Navigate by", tuple(MODES), initial_value=next(iter(MODES)))
         aspiration = [
             server.gui.add_slider(label, min=0.0, max=1.0, step=0.01, initial_value=0.5, visible=False)
@@ -105,6 +108,11 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
         else:
             nav.auto = True
             nav.start_sweep(step)
+
+    @resume.on_click
+    def _(event) -> None:
+        nav.auto = True
+        nav.start_sweep()
 
     @mode.on_update
     def _(event) -> None:
@@ -182,6 +190,7 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
         {
             "summary": summary,
             "density": density,
+            "resume": resume,
             "mode": mode,
             "aspiration": aspiration,
             "reference": reference_button,
