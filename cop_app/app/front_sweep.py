@@ -293,7 +293,10 @@ class FrontNavigator:
             if self._swept_for == ident:
                 return
             self._swept_for = ident
-        self.start_sweep()
+        try:
+            self.start_sweep()
+        except RuntimeError:  # the studio is closing: its job manager is shut down
+            log.debug("front sweep not started: the job manager is shut down")
 
     def start_sweep(self, step: float | None = None) -> SweepStatus | None:
         """(Re)start the sweep of the current plan at the slider's ρ, nearest-first from the slider's w."""
