@@ -3,8 +3,8 @@
 :func:`parallel_coordinates_figure` draws every computed point as a line over F_Π, F_Θ, F_E2LOG
 and, when evaluated, the median tracking error and the median EKF relative standard deviations.
 Feasible points are coloured by their F_E2LOG; infeasible ones are grey (never offered as results);
-the selected point is drawn in red on top. Points that were not evaluated sit on an ``n/a`` tick
-below each median axis.
+the selected point is drawn in red on top. Points that were not evaluated sit at ``n/a`` below
+each median axis. :func:`hypervolume_figure` plots the hypervolume history.
 """
 
 from __future__ import annotations
@@ -29,35 +29,38 @@ def _median_label(key: str) -> str:
     return {"kf_rel_std_median": "σ_kf/kf median", "km_rel_std_median": "σ_km/km median"}.get(key, key)
 
 
-def _dimension(label: str, values: np.ndarray, scale: float = 1.0) -> dict:
-    """A parcoords dimension; NaN values go to an ``n/a`` tick below the range."""
-    v = np.asarray(values, float) * scale
+NA_LEVEL = -0.12
+"""Height (axis units: 0 = the axis minimum, 1 = its maximum) of a value that was not evaluated."""
+
+
+def _axis(values: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Values scaled to [0, 1] over their finite range (NaN -> :data:`NA_LEVEL`), and the range."""
+    v = np.asarray(values, float)
     ok = np.isfinite(v)
     if not ok.any():
-        return {"label": label, "values": np.zeros_like(v), "tickvals": [0.0], "ticktext": ["n/a"]}
+        return np.full(v.shape, NA_LEVEL), math.nan, math.nan
     lo, hi = float(v[ok].min()), float(v[ok].max())
-    span = hi - lo if hi > lo else max(abs(hi), 1.0) * 0.1
-    if ok.all():
-        return {"label": label, "values": v, "range": [lo - 0.02 * span, hi + 0.02 * span]}
-    na = lo - 0.25 * span
-    ticks = list(np.linspace(lo, hi, 4))
-    return {
-        "label": label,
-        "values": np.where(ok, v, na),
-        "range": [na - 0.02 * span, hi + 0.02 * span],
-        "tickvals": [na, *ticks],
-        "ticktext": ["n/a", *[f"{t:.3g}" for t in ticks]],
-    }
+    span = hi - lo if hi > lo else 1.0
+    y = np.where(ok, (v - lo) / span, NA_LEVEL)
+    if hi == lo:
+        y = np.where(ok, 0.5, NA_LEVEL)
+    return y, lo, hi
 
 
 def parallel_coordinates_figure(
     points: Sequence[FrontPoint], selected: str | None = None, title: str = "Computed front"
 ) -> go.Figure:
-    """Parallel coordinates of ``points`` (objectives, then evaluation medians when any point has them).
+    """Parallel coordinates of ``points``: one polyline per point over the objectives, then the
+    evaluation medians when any point has them.
+
+    Each axis runs from the smallest (bottom) to the largest (top) value over the points, labelled
+    in its own units; a point without that value sits at ``n/a`` below the axis. Drawn with plain
+    SVG line traces (no WebGL: the dashboard also runs on software rendering). Feasible points are
+    coloured by F_E2LOG (dark = low), infeasible ones grey and dashed, the selection red and thick.
 
     Args:
         points: the computed front (:func:`cop_app.app.front_sweep.computed_front`).
-        selected: the name of the selected point (drawn red).
+        selected: the name of the selected point.
     """
     pts = list(points)
     fig = go.Figure()
@@ -65,50 +68,75 @@ def parallel_coordinates_figure(
         fig.update_layout(title=title + ": no points yet", height=360)
         return fig
     F = np.asarray([p.F for p in pts], float)
-    dims = [_dimension(label, F[:, i]) for label, i in OBJECTIVE_AXES]
+    columns = [(label, F[:, i], 1.0) for label, i in OBJECTIVE_AXES]
     median_keys = sorted({k for p in pts for k, v in p.medians.items() if math.isfinite(v)})
     for k in median_keys:
         vals = np.asarray([p.medians.get(k, math.nan) for p in pts], float)
-        dims.append(_dimension(_median_label(k), vals, 1e3 if k.startswith("tracking") else 1.0))
+        columns.append((_median_label(k), vals, 1e3 if k.startswith("tracking") else 1.0))
+    axes = [_axis(values * scale) for _, values, scale in columns]
+    Y = np.column_stack([a[0] for a in axes])
+    x = list(range(len(columns)))
     feasible = np.asarray([p.feasible for p in pts])
-    sel = np.asarray([p.name == selected for p in pts])
-    # colour value: 0 = infeasible (grey), 1 = selected (red), else F_E2LOG rank in (0.1, 0.9)
     e = F[:, 2]
-    rank = np.zeros(len(pts))
-    if feasible.any():
-        order = np.argsort(np.argsort(np.where(feasible, e, np.inf)))
-        n_ok = int(feasible.sum())
-        rank = 0.15 + 0.7 * order / max(n_ok - 1, 1)
-    colour = np.where(feasible, rank, 0.0)
-    colour = np.where(sel, 1.0, colour)
-    colorscale = [
-        [0.0, INFEASIBLE_COLOR],
-        [0.1, INFEASIBLE_COLOR],
-        [0.15, "#440154"],
-        [0.5, "#21918c"],
-        [0.85, "#fde725"],
-        [0.9, SELECTED_COLOR],
-        [1.0, SELECTED_COLOR],
-    ]
-    fig.add_trace(
-        go.Parcoords(
-            line={"color": colour, "colorscale": colorscale, "cmin": 0.0, "cmax": 1.0},
-            dimensions=dims,
-            labelangle=-20,
-            labelfont={"size": 11},
-            tickfont={"size": 9},
+    order = np.argsort(np.argsort(np.where(feasible, e, np.inf)))
+    n_ok = max(int(feasible.sum()) - 1, 1)
+    palette = ("#440154", "#3b528b", "#21918c", "#5ec962", "#fde725")
+    draw_order = sorted(range(len(pts)), key=lambda i: (pts[i].name == selected, feasible[i]))
+    for i in draw_order:
+        p = pts[i]
+        if p.name == selected:
+            line = {"color": SELECTED_COLOR, "width": 4}
+        elif not feasible[i]:
+            line = {"color": INFEASIBLE_COLOR, "width": 1.5, "dash": "dot"}
+        else:
+            line = {
+                "color": palette[min(int(order[i] / n_ok * (len(palette) - 1) + 0.5), len(palette) - 1)],
+                "width": 2,
+            }
+        hover = [
+            f"{p.name}<br>{label}: {'n/a' if not math.isfinite(v * scale) else f'{v * scale:.4g}'}"
+            for (label, values, scale), v in zip(columns, [c[1][i] for c in columns], strict=True)
+        ]
+        fig.add_trace(
+            go.Scatter(
+                x=x,
+                y=Y[i],
+                mode="lines+markers",
+                line=line,
+                marker={"size": 5},
+                name=p.name if feasible[i] else f"{p.name} (infeasible)",
+                hovertext=hover,
+                hoverinfo="text",
+                showlegend=False,
+            )
         )
-    )
+    for k, (_, lo, hi) in enumerate(axes):
+        fig.add_shape(type="line", x0=k, x1=k, y0=0, y1=1, line={"color": "#444", "width": 1})
+        for y, value in ((0.0, lo), (1.0, hi)):
+            if math.isfinite(value):
+                fig.add_annotation(
+                    x=k, y=y, text=f"{value:.4g}", showarrow=False, xshift=-4, xanchor="right", font={"size": 9}
+                )
+    if np.any(Y == NA_LEVEL):
+        fig.add_annotation(x=-0.35, y=NA_LEVEL, text="n/a", showarrow=False, font={"size": 9, "color": "#888"})
     n_bad = int((~feasible).sum())
+    sel = any(p.name == selected for p in pts)
     sub = (
-        f"{len(pts)} points"
-        + (f", {n_bad} infeasible (grey)" if n_bad else "")
-        + ("; selected in red" if sel.any() else "")
+        f"{len(pts)} points" + (f", {n_bad} infeasible (grey)" if n_bad else "") + ("; selected in red" if sel else "")
     )
     fig.update_layout(
         title={"text": f"{title} ({sub})", "font": {"size": 13}},
-        height=380,
-        margin={"l": 60, "r": 40, "t": 80, "b": 30},
+        height=400,
+        margin={"l": 40, "r": 20, "t": 60, "b": 90},
+        xaxis={
+            "tickvals": x,
+            "ticktext": [c[0] for c in columns],
+            "tickangle": -25,
+            "range": [-0.6, len(x) - 0.4],
+            "showgrid": False,
+        },
+        yaxis={"visible": False, "range": [NA_LEVEL - 0.08, 1.08]},
+        plot_bgcolor="white",
     )
     return fig
 

@@ -246,10 +246,19 @@ def test_parallel_coordinates_figure_greys_infeasible_and_marks_the_selection():
         ),
     ]
     fig = parallel_coordinates_figure(pts, selected="point-3")
-    pc = fig.data[0]
-    assert [d["label"] for d in pc.dimensions][:3] == ["F_Π [m s]", "F_Θ [(rev/s)² s]", "F_E2LOG [-]"]
-    assert len(pc.dimensions) == 4  # one evaluated median axis
-    colour = np.asarray(pc.line.color)
-    assert colour[1] == 0.0 and colour[2] == 1.0  # infeasible grey, selected red
-    assert list(pc.dimensions[3]["ticktext"])[0] == "n/a"
+    assert list(fig.layout.xaxis.ticktext) == [
+        "F_Π [m s]",
+        "F_Θ [(rev/s)² s]",
+        "F_E2LOG [-]",
+        "tracking median [mm] ±1 %",
+    ]
+    by_name = {t.name: t for t in fig.data}
+    assert set(by_name) == {"point-1", "point-2 (infeasible)", "point-3"}
+    assert fig.data[-1].name == "point-3" and by_name["point-3"].line.color == "#d62728"  # selection on top
+    assert by_name["point-2 (infeasible)"].line.color == "#b0b0b0"
+    # each axis spans its own range: point-1 has the smallest F_Pi (bottom), point-3 the largest (top)
+    np.testing.assert_allclose(by_name["point-1"].y[:3], [0.0, 0.5, 0.5])
+    np.testing.assert_allclose(by_name["point-3"].y[:3], [1.0, 1.0, 0.0])
+    assert by_name["point-1"].y[3] < 0 and by_name["point-3"].y[3] == 0.5  # not evaluated: n/a; one value
+    assert all(t.type == "scatter" for t in fig.data)  # SVG, no WebGL
     assert len(hypervolume_figure([(1, 0.1), (2, 0.3)]).data[0].x) == 2
