@@ -84,7 +84,7 @@ def bench_preset(name: str, workers: int, bench_store: Path) -> dict:
     return {
         "preset": name,
         "workers": workers,
-        "plan_from_store_s": plan_s,
+        "plan_s": plan_s,  # computed the first time, then answered from the store
         "sweep_s": sweep_s,
         "grid_points": status.total,
         "delivered": len(status.delivered),
