@@ -38,6 +38,7 @@ import numpy as np
 from cop_app import envelope
 from cop_app import tchebycheff as tch
 from cop_app.flight import CompiledFlight
+from cop_app.vocabulary import OK_STATUSES, Status
 
 FIRST_STEP = 0.05
 """Length of SLSQP's first step in scaled [0, 1] variables (sets the objective scale)."""
@@ -47,8 +48,8 @@ must be below -2e-3 (feasible: <= 0) and the end within 0.9 end_tolerance_m (fea
 approach an active constraint from outside; without the back-off most of them missed the true
 limits by a few per cent (the end at 10.2-10.8 mm for 10 mm), so a run kept an early feasible
 iterate as its best for dozens of evaluations."""
-STATUS_OK = ("converged", "max_evals", "max_time", "roundoff_limited")
-"""Statuses of a usable (feasible) result; others: infeasible, diverged, failed, cancelled."""
+STATUS_OK = OK_STATUSES
+"""Statuses of a usable (feasible) result (:data:`cop_app.vocabulary.OK_STATUSES`)."""
 
 
 @dataclass(frozen=True)
@@ -243,7 +244,7 @@ def optimize(
 
     F0, _ = ev.values(x0)
     if not np.all(np.isfinite(F0)):
-        return _result(ev, "diverged", "the initial trajectory's closed loop diverged", method, t0, x0)
+        return _result(ev, Status.DIVERGED, "the initial trajectory's closed loop diverged", method, t0, x0)
 
     lam = tch.scales(goal.weights, goal.utopia, goal.nadir)
     aug = goal.rho * tch.augmentation(goal.utopia, goal.nadir, goal.normalised)
@@ -333,14 +334,14 @@ def optimize(
     opt.set_ftol_rel(ftol_rel)
     if method == "cobyla":
         opt.set_initial_step(np.append(np.full(n, 0.05), [0.05] if epigraph else []))
-    status, message = "converged", ""
+    status, message = Status.CONVERGED, ""
     try:
         opt.optimize(xs)
         code = opt.last_optimize_result()
         if code == nlopt.MAXEVAL_REACHED:
-            status = "max_evals"
+            status = Status.MAX_EVALS
         elif code == nlopt.MAXTIME_REACHED:
-            status = "max_time"
+            status = Status.MAX_TIME
         message = {
             1: "success",
             2: "stopval reached",
@@ -350,15 +351,15 @@ def optimize(
             6: "time limit reached",
         }.get(code, f"NLopt code {code}")
     except Cancelled:
-        status, message = "cancelled", "cancelled by the caller"
+        status, message = Status.CANCELLED, "cancelled by the caller"
     except nlopt.RoundoffLimited:
-        status, message = "roundoff_limited", "stopped: roundoff-limited (best point kept)"
+        status, message = Status.ROUNDOFF_LIMITED, "stopped: roundoff-limited (best point kept)"
     except BaseException as exc:
         if ev.callback_error is not None:  # a defect in our own callbacks: surface it, never a status
             raise ev.callback_error from None
         if not isinstance(exc, RuntimeError):
             raise
-        status, message = "failed", f"NLopt failed: {exc}"  # its generic failure, e.g. a singular SLSQP step
+        status, message = Status.FAILED, f"NLopt failed: {exc}"  # its generic failure, e.g. a singular SLSQP step
     return _result(ev, status, message, method, t0, x0)
 
 
@@ -387,8 +388,8 @@ def _result(ev: _Evaluator, status, message, method, t0, x0) -> OptimizationResu
     measured: dict[str, float] = {}
     if np.all(np.isfinite(F)):
         measured = ev.flight.envelope(ev.z_of(x), ev.start, ev.target)
-    if status not in ("cancelled", "diverged") and not feasible:
-        status = "infeasible"
+    if status not in (Status.CANCELLED, Status.DIVERGED) and not feasible:
+        status = Status.INFEASIBLE
         broken = envelope.violations(ev.flight.preset, measured)
         if g[0] > 1e-6:
             broken.insert(0, f"rotor limits: KS aggregate {g[0]:.3g} > 0")
