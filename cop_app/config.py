@@ -28,10 +28,10 @@ import numpy as np
 
 
 def data_dir(name: str) -> Path:
-    """A shipped data directory, ``presets`` or ``static``.
+    """A shipped data directory, ``presets``, ``static`` or ``vehicles``.
 
     A wheel carries them inside the package (``pyproject.toml`` maps the repository's top-level
-    ``presets/`` and ``static/`` to ``cop_app/presets`` and ``cop_app/static``); a checkout or an
+    ``presets/``, ``static/`` and ``vehicles/`` to ``cop_app/presets``, ``cop_app/static`` and ``cop_app/vehicles``); a checkout or an
     editable install reads the repository's own.
     """
     package = Path(__file__).resolve().parent
@@ -62,13 +62,25 @@ def _f(default, lo=None, hi=None, unit="", doc="", choices=None, length=None):
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """AscTec Hummingbird (RotorS description files); brief Sec. 2."""
+    """One airframe: rigid body, rotor geometry and rotor limits; brief Sec. 2.
 
-    mass_kg: float = _f(0.716, 0.05, 50.0, "kg", "total mass (body 0.68 + 4 rotors x 0.009)")
+    The defaults are the AscTec Hummingbird (RotorS description files). Other airframes are data:
+    ``vehicles/NAME.toml`` (see :func:`load_vehicle`), selected in a preset by ``vehicle = "NAME"``
+    (or a path), or by ``[vehicle] airframe = "NAME"`` with some fields overridden.
+    """
+
+    airframe: str = _f("hummingbird", doc="name (or path) of the vehicle file the values come from (vehicles/*.toml)")
+    layout: str = _f(
+        "+",
+        doc="rotor layout: '+' (1 front +x, 2 left +y, 3 back -x, 4 right -y) or 'x' (Crazyflie order: "
+        "1 front-right, 2 back-right, 3 back-left, 4 front-left)",
+        choices=("+", "x"),
+    )
+    mass_kg: float = _f(0.716, 0.005, 50.0, "kg", "total mass (body 0.68 + 4 rotors x 0.009)")
     inertia_kg_m2: tuple[float, ...] = _f(
         [0.007, 0.007, 0.012], 1e-5, 10.0, "kg m^2", "diagonal of the inertia J", length=3
     )
-    arm_length_m: float = _f(0.17, 0.01, 2.0, "m", "rotor arm length l")
+    arm_length_m: float = _f(0.17, 0.01, 2.0, "m", "rotor arm length l (centre of mass to rotor axis)")
     kf: float = _f(3.375e-4, 1e-7, 1e-1, "N/(rev/s)^2", "nominal rotor thrust coefficient")
     km: float = _f(0.016, 1e-4, 1.0, "m", "nominal drag-moment coefficient (yaw torque = km x thrust)")
     rotor_speed_min_rev_s: float = _f(0.0, 0.0, 500.0, "rev/s", "minimum rotor speed")
@@ -419,6 +431,7 @@ def preset_from_dict(data: Mapping[str, Any]) -> Preset:
     description = data.get("description", "")
     if not isinstance(description, str):
         raise PresetError(f"description: expected a string, got {description!r}")
+    data = _resolve_vehicle(data)
     sections = {k: _build_section(cls, data.get(k, {}), k) for k, cls in _SECTIONS.items()}
     preset = Preset(name=name, description=description, **sections)
     _check_consistency(preset)
@@ -479,3 +492,104 @@ def load_preset(name_or_path: str | Path) -> Preset:
         raise PresetError(f"preset {path.name}: not valid TOML: {exc}") from None
     data.setdefault("name", path.stem)
     return preset_from_dict(data)
+
+
+# ------------------------------------------------------------------------------------------------ vehicle files
+@dataclass(frozen=True)
+class VehicleFile:
+    """An airframe as data (``vehicles/NAME.toml``): its parameters, default gains and the source of each number."""
+
+    name: str = field(metadata={"doc": "the airframe's name (the file's ``name``, else its stem)"})
+    description: str = field(metadata={"doc": "one line on the airframe"})
+    vehicle: VehicleParams = field(metadata={"doc": "the file's [vehicle] table"})
+    controller: ControllerGains = field(metadata={"doc": "the file's [controller] table: the airframe's default gains"})
+    sources: Mapping[str, str] = field(
+        metadata={"doc": "the file's [sources]: {'vehicle.mass_kg': where the number comes from, ...}"}
+    )
+    path: Path = field(metadata={"doc": "the file read"})
+
+
+def vehicle_dir() -> Path:
+    """The shipped vehicle files (``vehicles/``; ``cop_app/vehicles`` in a wheel)."""
+    return data_dir("vehicles")
+
+
+def available_vehicles() -> list[str]:
+    """Names of the vehicle files shipped in ``vehicles/``."""
+    return sorted(p.stem for p in vehicle_dir().glob("*.toml"))
+
+
+def _vehicle_path(name_or_path: str | Path, key: str) -> Path:
+    text = str(name_or_path)
+    path = Path(text)
+    if not path.suffix and "/" not in text:
+        path = vehicle_dir() / f"{text}.toml"
+    if not path.is_file():
+        raise PresetError(f"{key}: no vehicle file '{text}'; available: {', '.join(available_vehicles())} or a path")
+    return path
+
+
+def _read_vehicle_tables(name_or_path: str | Path, key: str = "vehicle") -> tuple[Path, dict[str, Any]]:
+    path = _vehicle_path(name_or_path, key)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise PresetError(f"{key}: vehicle file {path.name} is not valid TOML: {exc}") from None
+    allowed = {"name", "description", "vehicle", "controller", "sources"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise PresetError(
+            f"{key}: vehicle file {path.name}: unknown key '{unknown[0]}'; allowed: {', '.join(sorted(allowed))}"
+        )
+    for table in ("vehicle", "controller", "sources"):
+        if not isinstance(data.get(table, {}), Mapping):
+            raise PresetError(f"{key}: vehicle file {path.name}: '{table}' must be a table")
+    if "airframe" in data.get("vehicle", {}):
+        raise PresetError(f"{key}: vehicle file {path.name}: vehicle.airframe is set by the file's name, not in it")
+    return path, data
+
+
+def load_vehicle(name_or_path: str | Path) -> VehicleFile:
+    """Load a vehicle file by name (``vehicles/NAME.toml``) or path, validated like a preset's sections.
+
+    Raises:
+        PresetError: naming the file and key for an unknown key, a value out of range or a missing file.
+    """
+    path, data = _read_vehicle_tables(name_or_path)
+    airframe = str(name_or_path)
+    vehicle = _build_section(VehicleParams, {**data.get("vehicle", {}), "airframe": airframe}, f"{path.name}: vehicle")
+    controller = _build_section(ControllerGains, data.get("controller", {}), f"{path.name}: controller")
+    sources = data.get("sources", {})
+    if not all(isinstance(v, str) for v in sources.values()):
+        raise PresetError(f"vehicle file {path.name}: every sources entry must be a string")
+    return VehicleFile(
+        name=str(data.get("name", path.stem)),
+        description=str(data.get("description", "")),
+        vehicle=vehicle,
+        controller=controller,
+        sources=dict(sources),
+        path=path,
+    )
+
+
+def _resolve_vehicle(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """Expand ``vehicle = "NAME"`` / ``[vehicle] airframe = "NAME"`` into the file's values (preset values win).
+
+    The vehicle file's ``[controller]`` gains are the defaults of the preset's ``[controller]`` table.
+    """
+    vehicle = data.get("vehicle", {})
+    if isinstance(vehicle, str):
+        vehicle = {"airframe": vehicle}
+    if not isinstance(vehicle, Mapping) or "airframe" not in vehicle:
+        return data
+    airframe = vehicle["airframe"]
+    if not isinstance(airframe, str) or not airframe:
+        raise PresetError(f"vehicle.airframe: expected a vehicle name ({', '.join(available_vehicles())}) or a path")
+    _, file_data = _read_vehicle_tables(airframe, "vehicle.airframe")
+    controller = data.get("controller", {})
+    if not isinstance(controller, Mapping):
+        raise PresetError(f"controller: expected a table, got {controller!r}")
+    out = dict(data)
+    out["vehicle"] = {**file_data.get("vehicle", {}), **vehicle}
+    out["controller"] = {**file_data.get("controller", {}), **controller}
+    return out

@@ -61,7 +61,7 @@ def lee_control(x, xi, ref, p_c, *, vehicle: VehicleParams, gains: ControllerGai
     R_d = ca.horzcat(b1d, b2d, b3d)
     e_q = 0.5 * vee(R_d.T @ R - R.T @ R_d)
     torque = -ca.DM(gains.k_q) * e_q - ca.DM(gains.k_omega) * omega
-    u = allocation_inverse(p_c, vehicle.arm_length_m) @ ca.vertcat(thrust, torque)
+    u = allocation_inverse(p_c, vehicle.arm_length_m, vehicle.layout) @ ca.vertcat(thrust, torque)
     return u, e_r
 
 

@@ -10,14 +10,29 @@ rotating body vectors to world vectors, and body angular velocity ``omega_body``
     \dot q = \tfrac12 q \otimes (0, \omega), \quad
     \dot\omega = J^{-1}(\tau - \omega \times J\omega)
 
-The input is ``u_i = omega_i^2`` in (rev/s)^2 and :math:`[f, \tau] = S(p) u` with the "+"
-allocation of the paper's removed Eq. ``allocmatrix`` (rotor 1 front +x, 2 left +y,
-3 back -x, 4 right -y):
+The input is ``u_i = omega_i^2`` in (rev/s)^2 and :math:`[f, \tau] = S(p) u`. Rotor :math:`i` sits at
+:math:`r_i` in the body plane, pushes :math:`f_i = k_f u_i` along body z and turns the body about z with
+:math:`s_i k_m f_i` (:math:`s_i = +1` for a clockwise rotor seen from above, -1 counter-clockwise), so
 
 .. math::
-    S = k_f \begin{bmatrix} 1 & 1 & 1 & 1 \\ 0 & \ell & 0 & -\ell \\
+    f = \sum_i f_i, \qquad \tau = \sum_i r_i \times (0, 0, f_i) + (0, 0, k_m \textstyle\sum_i s_i f_i).
+
+Two layouts (:data:`LAYOUTS`, :func:`rotor_geometry`). The "+" layout of the paper's removed
+Eq. ``allocmatrix`` (rotor 1 front +x CW, 2 left +y CCW, 3 back -x CW, 4 right -y CCW):
+
+.. math::
+    S_+ = k_f \begin{bmatrix} 1 & 1 & 1 & 1 \\ 0 & \ell & 0 & -\ell \\
     -\ell & 0 & \ell & 0 \\ k_m & -k_m & k_m & -k_m \end{bmatrix}
 
+and the "x" layout in the Crazyflie firmware's motor order (1 front-right CCW, 2 back-right CW,
+3 back-left CCW, 4 front-left CW; rotors at :math:`\ell (\pm 1, \pm 1)/\sqrt 2`), with
+:math:`a = \ell / \sqrt 2`:
+
+.. math::
+    S_\times = k_f \begin{bmatrix} 1 & 1 & 1 & 1 \\ -a & -a & a & a \\
+    -a & a & a & -a \\ -k_m & k_m & -k_m & k_m \end{bmatrix}
+
+Both have orthogonal rows, so :math:`S^{-1} = S^\top \operatorname{diag}(1/\|S_{j,:}\|^2)` in closed form.
 The uncertain parameters are ``p = (kf, km)``. Every function here is written for CasADi
 symbols (``SX``/``MX``) and also evaluates on numbers through the ``*_function`` factories.
 """
@@ -59,33 +74,73 @@ def rotation_matrix(quat_wxyz):
     )
 
 
-def allocation_matrix(p, arm_length_m: float):
-    """S(p) (4, 4): [f (N), tau (N m)] = S u with u in (rev/s)^2 and p = (kf, km)."""
+LAYOUTS: tuple[str, ...] = ("+", "x")
+"""Rotor layouts of :func:`allocation_matrix` (``VehicleParams.layout``)."""
+
+
+def rotor_geometry(layout: str, arm_length_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotor positions (4, 3) m in the body frame and spin signs (4,) (+1 clockwise seen from above).
+
+    The yaw reaction torque of rotor i is ``spin[i] * km * f_i``; its roll/pitch torque is ``r_i x (0, 0, f_i)``.
+    """
+    if layout == "+":
+        unit = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+        spin = np.array([1.0, -1.0, 1.0, -1.0])
+    elif layout == "x":
+        unit = np.array([[1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]) / np.sqrt(2.0)
+        spin = np.array([-1.0, 1.0, -1.0, 1.0])
+    else:
+        raise ValueError(f"layout: {layout!r} is not allowed; expected one of {', '.join(map(repr, LAYOUTS))}")
+    return np.column_stack([arm_length_m * unit, np.zeros(4)]), spin
+
+
+def allocation_matrix(p, arm_length_m: float, layout: str = "+"):
+    """S(p) (4, 4): [f (N), tau (N m)] = S u with u in (rev/s)^2, p = (kf, km) and the rotor layout."""
     kf, km, arm = p[0], p[1], arm_length_m
-    return kf * ca.vertcat(
-        ca.horzcat(1, 1, 1, 1),
-        ca.horzcat(0, arm, 0, -arm),
-        ca.horzcat(-arm, 0, arm, 0),
-        ca.horzcat(km, -km, km, -km),
-    )
+    if layout == "+":
+        return kf * ca.vertcat(
+            ca.horzcat(1, 1, 1, 1),
+            ca.horzcat(0, arm, 0, -arm),
+            ca.horzcat(-arm, 0, arm, 0),
+            ca.horzcat(km, -km, km, -km),
+        )
+    if layout == "x":
+        a = arm / np.sqrt(2.0)
+        return kf * ca.vertcat(
+            ca.horzcat(1, 1, 1, 1),
+            ca.horzcat(-a, -a, a, a),
+            ca.horzcat(-a, a, a, -a),
+            ca.horzcat(-km, km, -km, km),
+        )
+    raise ValueError(f"layout: {layout!r} is not allowed; expected one of {', '.join(map(repr, LAYOUTS))}")
 
 
-def allocation_inverse(p, arm_length_m: float):
+def allocation_inverse(p, arm_length_m: float, layout: str = "+"):
     """S(p)^-1 (4, 4) in closed form: u = S^-1 [f, tau]."""
     kf, km, arm = p[0], p[1], arm_length_m
-    a, b, c = 1 / (4 * kf), 1 / (2 * kf * arm), 1 / (4 * kf * km)
-    return ca.vertcat(
-        ca.horzcat(a, 0, -b, c),
-        ca.horzcat(a, b, 0, -c),
-        ca.horzcat(a, 0, b, c),
-        ca.horzcat(a, -b, 0, -c),
-    )
+    if layout == "+":
+        a, b, c = 1 / (4 * kf), 1 / (2 * kf * arm), 1 / (4 * kf * km)
+        return ca.vertcat(
+            ca.horzcat(a, 0, -b, c),
+            ca.horzcat(a, b, 0, -c),
+            ca.horzcat(a, 0, b, c),
+            ca.horzcat(a, -b, 0, -c),
+        )
+    if layout == "x":
+        a, b, c = 1 / (4 * kf), np.sqrt(2.0) / (4 * kf * arm), 1 / (4 * kf * km)
+        return ca.vertcat(
+            ca.horzcat(a, -b, -b, -c),
+            ca.horzcat(a, -b, b, c),
+            ca.horzcat(a, b, b, -c),
+            ca.horzcat(a, b, -b, c),
+        )
+    raise ValueError(f"layout: {layout!r} is not allowed; expected one of {', '.join(map(repr, LAYOUTS))}")
 
 
 def dynamics(x, u, p, *, vehicle: VehicleParams):
     """x_dot (13,) of state x (13,), input u (4,) (rev/s)^2 and parameters p = (kf, km)."""
     v, q, omega = x[3:6], x[6:10], x[10:13]
-    wrench = allocation_matrix(p, vehicle.arm_length_m) @ u
+    wrench = allocation_matrix(p, vehicle.arm_length_m, vehicle.layout) @ u
     thrust, torque = wrench[0], wrench[1:4]
     J = ca.diag(ca.DM(vehicle.inertia_kg_m2))
     J_inv = ca.diag(ca.DM(1.0 / np.asarray(vehicle.inertia_kg_m2)))

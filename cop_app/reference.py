@@ -14,6 +14,7 @@ from scipy.integrate import solve_ivp
 
 from cop_app.bezier import PiecewiseBezier
 from cop_app.config import Preset
+from cop_app.model import rotor_geometry
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
@@ -36,6 +37,12 @@ def closed_loop_rhs(preset: Preset, curve: PiecewiseBezier, p: np.ndarray):
     kf_c, km_c = v.kf, v.km
     kf, km = p
     e3 = np.array([0.0, 0.0, 1.0])
+    positions, spin = rotor_geometry(v.layout, arm)
+
+    def wrench_matrix(kf_: float, km_: float) -> np.ndarray:
+        """(4, 4) [f, tau] per u: thrust sum, r_i x (0, 0, kf u_i), yaw spin_i km kf u_i."""
+        torque = np.cross(positions, [0.0, 0.0, 1.0])  # r_i x e3, per unit thrust
+        return kf_ * np.vstack([np.ones(4), torque[:, 0], torque[:, 1], km_ * spin])
 
     def control(t, z):
         r, vel, q, om, xi = z[0:3], z[3:6], z[6:10], z[10:13], z[13:16]
@@ -52,6 +59,8 @@ def closed_loop_rhs(preset: Preset, curve: PiecewiseBezier, p: np.ndarray):
         E = Rd.T @ R - R.T @ Rd
         e_q = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
         tau = -np.asarray(gains.k_q) * e_q - np.asarray(gains.k_omega) * om
+        if v.layout != "+":  # any other layout: S(p_c) from r_i x F_i and the spin signs, solved
+            return np.linalg.solve(wrench_matrix(kf_c, km_c), np.array([f, *tau])), e_r
         # u = S(p_c)^-1 [f, tau] for the "+" layout
         u = np.array(
             [
@@ -67,7 +76,10 @@ def closed_loop_rhs(preset: Preset, curve: PiecewiseBezier, p: np.ndarray):
         u, e_r = control(t, z)
         vel, q, om = z[3:6], z[6:10], z[10:13]
         thrust = kf * u.sum()
-        tau = kf * np.array([arm * (u[1] - u[3]), arm * (u[2] - u[0]), km * (u[0] - u[1] + u[2] - u[3])])
+        if v.layout == "+":
+            tau = kf * np.array([arm * (u[1] - u[3]), arm * (u[2] - u[0]), km * (u[0] - u[1] + u[2] - u[3])])
+        else:
+            tau = (wrench_matrix(kf, km) @ u)[1:]
         acc = -g * e3 + thrust / m * quat_to_rotation(q)[:, 2]
         w, x, y, zq = q
         ox, oy, oz = om
