@@ -150,6 +150,8 @@ def cmd_export(args) -> int:
     from cop_app import export, pipeline
 
     preset, target = _preset_from_args(args)
+    if args.n_jc is not None:
+        preset = preset.with_changes(trajectory={"n_jc": args.n_jc})
     # validate the output options before planning (a plan may take minutes)
     if args.format not in export.FORMATS:
         raise PresetError(
@@ -158,6 +160,24 @@ def cmd_export(args) -> int:
     lo, hi = export.RATE_RANGE_HZ
     if not lo <= args.rate <= hi:
         raise PresetError(f"--rate: {args.rate:g} is outside the allowed range [{lo:g}, {hi:g}] Hz")
+    lo, hi = export.TIMESCALE_RANGE
+    if not lo <= args.timescale <= hi:
+        raise PresetError(f"--timescale: {args.timescale:g} is outside the allowed range [{lo:g}, {hi:g}]")
+    if args.offset is not None and args.start_at is not None:
+        raise PresetError("--offset and --start-at: give one of them")
+    options = export.ExportOptions(
+        rate_hz=args.rate,
+        offset_m=tuple(args.offset) if args.offset is not None else (0.0, 0.0, 0.0),
+        start_at_m=tuple(args.start_at) if args.start_at is not None else None,
+        timescale=args.timescale,
+        yaw=args.yaw,
+        quaternion=args.quaternion,
+        metadata=args.metadata,
+        single_piece=args.single_piece,
+        floor_z_m=args.floor,
+    )
+    if args.format == "poly" and args.yaw == "wrapped":
+        raise PresetError("--yaw: 'wrapped' applies to --format csv only (a polynomial's yaw stays continuous)")
     store = _store(args)
     problem = pipeline.problem_for(preset, target)
     kind = args.kind
@@ -173,18 +193,35 @@ def cmd_export(args) -> int:
         stage = pipeline.StageResult.from_payload(payload, point_id=int(kind[6:]))
     else:
         raise PresetError(f"--kind: {kind!r} is not allowed; expected one of {', '.join(KINDS)} or point-ID")
-    name, data = export.export_trajectory(
+    envelope = getattr(stage.result, "envelope", None) or None
+    bundle = export.export_bundle(
         problem,
         stage.z,
         np.asarray(problem.trajectory.start),
         problem.trajectory.resolved_target(),
         fmt=args.format,
-        rate_hz=args.rate,
+        options=options,
         label=kind,
+        envelope=envelope,
     )
+    (name, data), *extra = bundle.files.items()
     out = Path(args.out) if args.out else Path(name)
     out.write_bytes(data)
     print(f"wrote {out} ({len(data)} bytes, {args.format})")
+    for extra_name, extra_data in extra:
+        path = out.with_name(out.name + extra_name[len(name) :])
+        path.write_bytes(extra_data)
+        print(f"wrote {path} ({len(extra_data)} bytes, metadata)")
+    note = bundle.metadata.get("pieces_note")
+    if note:
+        print(f"note: {note}")
+    print(bundle.report.to_text())
+    if not bundle.report.ok:
+        print(
+            f"warning: the trajectory exceeds {len(bundle.report.violations)} limit(s) of {preset.vehicle.airframe}",
+            file=sys.stderr,
+        )
+        return 1 if args.strict else 0
     return 0
 
 
@@ -262,6 +299,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=100.0, help="sampling rate of the csv format, Hz")
     p.add_argument("--optimizer", choices=("gradient", "cobyla"))
     p.add_argument("--out", help="output file (default: a descriptive name in the current folder)")
+    p.add_argument("--offset", type=float, nargs=3, metavar=("X", "Y", "Z"), help="add this to every position (m)")
+    p.add_argument(
+        "--start-at", type=float, nargs=3, metavar=("X", "Y", "Z"), help="shift the file so it starts here (m)"
+    )
+    p.add_argument("--timescale", type=float, default=1.0, help="t' = s t: 2 flies twice as slow (range 0.1-10)")
+    p.add_argument("--yaw", choices=("unwrapped", "wrapped"), default="unwrapped", help="yaw column convention")
+    p.add_argument("--quaternion", choices=("wxyz", "xyzw"), default="wxyz", help="scalar first, or scalar last (ROS)")
+    p.add_argument(
+        "--metadata",
+        choices=("sidecar", "comments"),
+        default="sidecar",
+        help="metadata in FILE.json (default; plain CSV for pandas/numpy) or as '# key: value' lines",
+    )
+    p.add_argument("--single-piece", choices=("split", "refuse"), default="split", help="one-piece polynomial files")
+    p.add_argument(
+        "--floor", type=float, help="lowest z allowed by the feasibility report (default: box low z + offset)"
+    )
+    p.add_argument("--n-jc", type=int, choices=(3, 4), help="joining conditions: 4 plans C^3 curves (jerk continuous)")
+    p.add_argument("--strict", action="store_true", help="exit status 1 when the feasibility report fails")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("campaign", help="the paper's evaluation campaign with an HTML report")
