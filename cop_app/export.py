@@ -362,13 +362,34 @@ def _flight_rk4(preset: Preset, structure: FlightStructure, z, start, target, t:
     return states, u, source
 
 
+class PolynomialCurve:
+    """A :class:`~cop_app.bezier.PiecewiseBezier` as a SciPy ``PPoly`` (same values; evaluated ~100x faster per
+    call, for ODE right-hand sides). Duck-types ``evaluate(t, order) -> (M, 4)``."""
+
+    def __init__(self, curve: PiecewiseBezier):
+        from scipy.interpolate import PPoly
+
+        from cop_app.bezier import to_power_basis
+
+        coeffs = to_power_basis(curve)  # (n, d + 1, 4), tau^j
+        self.duration_s = curve.duration_s
+        self._pp = PPoly(np.transpose(coeffs[:, ::-1, :], (1, 0, 2)), curve.knots)
+        self._derivatives = [self._pp.derivative(k) if k else self._pp for k in range(4)]
+
+    def evaluate(self, t: ArrayLike, order: int = 0) -> np.ndarray:
+        times = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration_s)
+        if order < len(self._derivatives):
+            return self._derivatives[order](times)
+        return self._pp.derivative(order)(times)
+
+
 def _flight_scipy(preset: Preset, curve: PiecewiseBezier, start: np.ndarray, t: np.ndarray):
     """The nominal closed loop on a (time-scaled) curve, flown by the NumPy closed loop and DOP853."""
     from scipy.integrate import solve_ivp
 
     from cop_app import reference
 
-    rhs, control = reference.closed_loop_rhs(preset, curve, preset.vehicle.p_nominal)
+    rhs, control = reference.closed_loop_rhs(preset, PolynomialCurve(curve), preset.vehicle.p_nominal)
     sol = solve_ivp(
         rhs,
         (0.0, curve.duration_s),
