@@ -1161,6 +1161,9 @@ def export_trajectory(
 ) -> tuple[str, bytes]:
     """The CSV of :func:`export_bundle` alone (one downloadable file).
 
+    Without ``options`` the sampled CSV carries its metadata as ``# key: value`` lines (one file has no sidecar);
+    pass ``ExportOptions(metadata="sidecar")`` for the plain CSV (and use :func:`export_bundle` for the sidecar).
+
     Args:
         preset: the problem.
         z: (n_dec,) optimiser vector.
@@ -1179,5 +1182,5 @@ def export_trajectory(
     """
     if fmt not in FORMATS:
         raise ValueError(f"format: {fmt!r} is not allowed; expected one of {', '.join(map(repr, FORMATS))}")
-    options = _options(options, rate_hz)
-    return export_bundle(preset, z, start, target, fmt=fmt, options=options, label=label, envelope={}).main
+    options = _options(options or ExportOptions(metadata="comments"), rate_hz)
+    return export_bundle(preset, z, start, target, fmt=fmt, options=options, label=label).main
