@@ -8,6 +8,7 @@ store); the repeated plan and the exports are answered from that store.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -233,7 +234,8 @@ def test_export_csv_and_poly_parse_and_describe_the_same_curve(first_plan, cli_s
     t = sampled["t_s"]
     assert t.size == int(demo.trajectory.duration_s * 50) + 1
     np.testing.assert_allclose(t, np.arange(t.size) / 50.0, rtol=0, atol=1e-12)
-    assert sampled["meta"]["problem_key"] == pipeline.problem_for(demo).problem_key()
+    sidecar = json.loads(Path(f"{csv_path}.json").read_text())  # the metadata: beside the plain CSV
+    assert sidecar["problem_key"] == pipeline.problem_for(demo).problem_key()
 
     pieces = export.read_polynomial_csv(poly_path.read_text())
     assert len(pieces) == demo.trajectory.pieces

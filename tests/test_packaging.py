@@ -27,6 +27,7 @@ assert data_dir("presets").resolve() == root / "cop_app" / "presets", data_dir("
 print(" ".join(available_presets()))
 print(load_preset("demo").trajectory.duration_s)
 print((data_dir("static") / "quadrotor.glb").stat().st_size)
+assert load_preset("crazyflie").vehicle.layout == "x", "the vehicle files ship in the wheel"
 """
 
 
@@ -35,7 +36,7 @@ def test_wheel_carries_presets_and_mesh_and_runs_outside_the_checkout(tmp_path: 
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(REPO / name, src / name)
-    for name in ("cop_app", "presets", "static"):
+    for name in ("cop_app", "presets", "static", "vehicles"):
         shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
     dist = tmp_path / "dist"
     build = subprocess.run(
@@ -51,6 +52,7 @@ def test_wheel_carries_presets_and_mesh_and_runs_outside_the_checkout(tmp_path: 
         shipped_presets = sorted(p.name for p in (REPO / "presets").glob("*.toml"))
         assert {f"cop_app/presets/{n}" for n in shipped_presets} <= names
         assert "cop_app/static/quadrotor.glb" in names
+        assert {"cop_app/vehicles/hummingbird.toml", "cop_app/vehicles/crazyflie.toml"} <= names
         site = tmp_path / "site"
         zf.extractall(site)
 
