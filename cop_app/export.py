@@ -690,17 +690,12 @@ def feasibility_report(
 
 
 # ---------------------------------------------------------------------------------------------- sampled CSV
-def _measured_envelope(preset: Preset, z, start, target) -> dict[str, float] | None:
-    """The measured envelope of the plan's nominal flight (cop_app.envelope), when that module is available."""
-    try:
-        from cop_app import envelope  # the flight-envelope module (issue 10)
-    except ImportError:
-        return None
-    try:
-        nominal = get_flight(preset).nominal(z, start, target)
-        return {k: float(v) for k, v in envelope.measure(preset, nominal).items()}
-    except Exception:  # noqa: BLE001 - metadata only; a failure here must not block an export
-        return None
+def _measured_envelope(preset: Preset, z, start, target) -> dict[str, float]:
+    """The measured envelope of the plan's nominal flight and its reference (:func:`cop_app.envelope.measure`)."""
+    from cop_app import envelope
+    nominal = get_flight(preset).nominal(z, start, target)
+    curve = FlightStructure(preset).curve(z, start, target)
+    return {k: float(v) for k, v in envelope.measure(preset, nominal, curve).items()}
 
 
 def _metadata(
