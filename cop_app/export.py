@@ -693,6 +693,7 @@ def feasibility_report(
 def _measured_envelope(preset: Preset, z, start, target) -> dict[str, float]:
     """The measured envelope of the plan's nominal flight and its reference (:func:`cop_app.envelope.measure`)."""
     from cop_app import envelope
+
     nominal = get_flight(preset).nominal(z, start, target)
     curve = FlightStructure(preset).curve(z, start, target)
     return {k: float(v) for k, v in envelope.measure(preset, nominal, curve).items()}
