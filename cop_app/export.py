@@ -607,11 +607,13 @@ def feasibility_of(preset: Preset, traj: ExportedTrajectory, floor_z_m: float | 
     speed_ref = np.linalg.norm(ref[:, 4:7], axis=1)
     speed_fl = np.linalg.norm(X[:, 7:10], axis=1)
     acc_ref = np.linalg.norm(ref[:, 8:11], axis=1)
-    acc_fl = np.linalg.norm(np.gradient(X[:, 7:10], t, axis=0), axis=1) if t.size > 1 else np.zeros(1)
     rotor = traj.rotor_speed_rev_s
     thrust_fl = v.kf * np.sum(np.sign(rotor) * rotor**2, axis=1)
     q = X[:, 3:7] / np.linalg.norm(X[:, 3:7], axis=1)[:, None]
-    cos_tilt_fl = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)  # R[2, 2]
+    qw, qx, qy, qz = q.T
+    Re3 = np.column_stack([2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx**2 + qy**2)])
+    acc_fl = np.linalg.norm((thrust_fl / v.mass_kg)[:, None] * Re3 - [0.0, 0.0, v.gravity_m_s2], axis=1)
+    cos_tilt_fl = Re3[:, 2]
     tilt_fl = np.degrees(np.arccos(np.clip(cos_tilt_fl, -1.0, 1.0)))
     tilt_ref = np.degrees(flat.tilt_rad)
     if floor_z_m is None:
