@@ -1137,6 +1137,7 @@ def export_bundle(
     else:
         curve, note = _poly_curve(traj.curve, options)
         meta = _metadata(preset, z, start, target, traj, options, "poly", report, envelope, None, note)
+        meta["pieces"] = int(curve.pieces)  # after a split of a one-piece curve
         name = f"{stem}_poly.csv"
         rows = polynomial_rows(curve, POLY_CSV_DEGREE)
         text = ",".join(POLY_CSV_HEADER) + "\n" + "".join(_numbers(row) + "\n" for row in rows)
