@@ -223,6 +223,13 @@ def cmd_export(args) -> int:
         stage = pipeline.StageResult.from_payload(payload, point_id=int(kind[6:]))
     else:
         raise PresetError(f"--kind: {kind!r} is not allowed; expected one of {', '.join(KINDS)} or point-ID")
+    if not stage.result.ok and not args.force:
+        raise PresetError(
+            f"--kind: the {kind} result is {stage.result.status} ({stage.result.message}); it is not a plan to fly "
+            "(--force writes it anyway)"
+        )
+    if not stage.accepted:
+        print(f"warning: the {kind} result was rejected by the posterior filter: not a COP trajectory", file=sys.stderr)
     envelope = getattr(stage.result, "envelope", None) or None
     bundle = export.export_bundle(
         problem,
@@ -348,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--n-jc", type=int, choices=(3, 4), help="joining conditions: 4 plans C^3 curves (jerk continuous)")
     p.add_argument("--strict", action="store_true", help="exit status 1 when the feasibility report fails")
+    p.add_argument("--force", action="store_true", help="also write a result that is not usable (e.g. infeasible)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("campaign", help="the paper's evaluation campaign with an HTML report")

@@ -81,3 +81,15 @@ def test_bad_export_options_fail_before_planning(extra, fragments, capsys, monke
     assert code == 2 and line.startswith("error: "), err
     for fragment in fragments:
         assert fragment in line, line
+
+
+def test_an_infeasible_result_is_not_exported_as_a_plan(capsys, monkeypatch):
+    from types import SimpleNamespace
+
+    bad = SimpleNamespace(ok=False, status="infeasible", message="speed_max_m_s: 2.1 m/s > 1.5 m/s")
+    stage = SimpleNamespace(result=bad, accepted=True, z=np.zeros(3))
+    monkeypatch.setattr(pipeline, "plan", lambda *a, **k: SimpleNamespace(stages={"cop": stage}))
+    code, out, err = _run(capsys, "export", "--preset", "demo", "--no-store", "--kind", "cop")
+    line = err.strip().splitlines()[-1]
+    assert code == 2 and "infeasible" in line and "speed_max_m_s" in line and "--force" in line
+    assert "wrote" not in out
