@@ -68,6 +68,6 @@ def test_wheel_carries_presets_and_mesh_and_runs_outside_the_checkout(tmp_path: 
     )
     assert run.returncode == 0, run.stderr[-2000:]
     names_line, duration, glb_size = run.stdout.split("\n")[:3]
-    assert names_line.split() == [Path(n).stem for n in shipped_presets]
+    assert names_line.split() == sorted(Path(n).stem for n in shipped_presets)  # stems sort unlike file names
     assert float(duration) == 6.0
     assert int(glb_size) == (REPO / "static" / "quadrotor.glb").stat().st_size
