@@ -307,6 +307,8 @@ def cmd_export(args) -> int:
     from cop_app import export, pipeline
 
     preset, target = _preset_from_args(args)
+    if args.n_jc is not None:
+        preset = preset.with_changes(trajectory={"n_jc": args.n_jc})
     # validate the output options before planning (a plan may take minutes)
     if args.format not in export.FORMATS:
         raise PresetError(
@@ -315,6 +317,24 @@ def cmd_export(args) -> int:
     lo, hi = export.RATE_RANGE_HZ
     if not lo <= args.rate <= hi:
         raise PresetError(f"--rate: {args.rate:g} is outside the allowed range [{lo:g}, {hi:g}] Hz")
+    lo, hi = export.TIMESCALE_RANGE
+    if not lo <= args.timescale <= hi:
+        raise PresetError(f"--timescale: {args.timescale:g} is outside the allowed range [{lo:g}, {hi:g}]")
+    if args.offset is not None and args.start_at is not None:
+        raise PresetError("--offset and --start-at: give one of them")
+    options = export.ExportOptions(
+        rate_hz=args.rate,
+        offset_m=tuple(args.offset) if args.offset is not None else (0.0, 0.0, 0.0),
+        start_at_m=tuple(args.start_at) if args.start_at is not None else None,
+        timescale=args.timescale,
+        yaw=args.yaw,
+        quaternion=args.quaternion,
+        metadata=args.metadata,
+        single_piece=args.single_piece,
+        floor_z_m=args.floor,
+    )
+    if args.format == "poly" and args.yaw == "wrapped":
+        raise PresetError("--yaw: 'wrapped' applies to --format csv only (a polynomial's yaw stays continuous)")
     kind, point_id = args.kind, None
     if kind.startswith("point-") and kind[6:].isdigit():
         point_id = int(kind[6:])
@@ -335,18 +355,42 @@ def cmd_export(args) -> int:
         if payload is None:
             raise PresetError(f"--kind: no stored point {point_id}")
         stage = pipeline.StageResult.from_payload(payload, point_id=point_id)
-    name, data = export.export_trajectory(
+    if not stage.result.ok and not args.force:
+        raise PresetError(
+            f"--kind: the {kind} result is {stage.result.status} ({stage.result.message}); it is not a plan to fly "
+            "(--force writes it anyway)"
+        )
+    if not stage.accepted:
+        print(f"warning: the {kind} result was rejected by the posterior filter: not a COP trajectory", file=sys.stderr)
+    envelope = getattr(stage.result, "envelope", None) or None
+    bundle = export.export_bundle(
         problem,
         stage.z,
         np.asarray(problem.trajectory.start),
         problem.trajectory.resolved_target(),
         fmt=args.format,
-        rate_hz=args.rate,
+        options=options,
         label=kind,
+        envelope=envelope,
     )
+    (name, data), *extra = bundle.files.items()
     out = out if out is not None else _check_out_file(name)
     _write_file(out, data)
     print(f"wrote {out} ({len(data)} bytes, {args.format})")
+    for extra_name, extra_data in extra:
+        path = _check_out_file(out.with_name(out.name + extra_name[len(name) :]))
+        _write_file(path, extra_data)
+        print(f"wrote {path} ({len(extra_data)} bytes, metadata)")
+    note = bundle.metadata.get("pieces_note")
+    if note:
+        print(f"note: {note}")
+    print(bundle.report.to_text())
+    if not bundle.report.ok:
+        print(
+            f"warning: the trajectory exceeds {len(bundle.report.violations)} limit(s) of {preset.vehicle.airframe}",
+            file=sys.stderr,
+        )
+        return 1 if args.strict else 0
     return 0
 
 
@@ -478,6 +522,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=100.0, help="sampling rate of the csv format, Hz")
     p.add_argument("--optimizer", choices=("gradient", "cobyla"))
     p.add_argument("--out", help="output file (default: a descriptive name in the current folder)")
+    p.add_argument("--offset", type=float, nargs=3, metavar=("X", "Y", "Z"), help="add this to every position (m)")
+    p.add_argument(
+        "--start-at", type=float, nargs=3, metavar=("X", "Y", "Z"), help="shift the file so it starts here (m)"
+    )
+    p.add_argument("--timescale", type=float, default=1.0, help="t' = s t: 2 flies twice as slow (range 0.1-10)")
+    p.add_argument("--yaw", choices=("unwrapped", "wrapped"), default="unwrapped", help="yaw column convention")
+    p.add_argument("--quaternion", choices=("wxyz", "xyzw"), default="wxyz", help="scalar first, or scalar last (ROS)")
+    p.add_argument(
+        "--metadata",
+        choices=("sidecar", "comments"),
+        default="sidecar",
+        help="metadata in FILE.json (default; plain CSV for pandas/numpy) or as '# key: value' lines",
+    )
+    p.add_argument("--single-piece", choices=("split", "refuse"), default="split", help="one-piece polynomial files")
+    p.add_argument(
+        "--floor", type=float, help="lowest z allowed by the feasibility report (default: box low z + offset)"
+    )
+    p.add_argument("--n-jc", type=int, choices=(3, 4), help="joining conditions: 4 plans C^3 curves (jerk continuous)")
+    p.add_argument("--strict", action="store_true", help="exit status 1 when the feasibility report fails")
+    p.add_argument("--force", action="store_true", help="also write a result that is not usable (e.g. infeasible)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("front", help="sweep the Pareto front on the worker pool and write it as CSV")
