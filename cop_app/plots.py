@@ -49,13 +49,18 @@ __all__ = [
     "KIND_COLORS",
     "KIND_LABELS",
     "KIND_ORDER",
+    "KIND_SYMBOLS",
+    "PARETO_SCALES",
+    "TRACKING_AXIS_TITLE",
     "POINT_PALETTE",
+    "convergence_aspect",
     "convergence_figure",
     "convergence_statistics",
     "estimation_box_figure",
     "figure_to_html",
     "kind_color",
     "kind_label",
+    "log_ticks",
     "normalise_history",
     "pad_histories",
     "pareto_figure",
@@ -87,8 +92,24 @@ KIND_LABELS: dict[str, str] = {
 }
 """Display label of each trajectory kind."""
 
-POINT_PALETTE: list[str] = ["#9467bd", "#c39bd3", "#6a3d9a", "#b279a2", "#8e6bbf", "#d4a6e8", "#5e3c99", "#a05195"]
-"""Purple-ish palette for user Pareto points ``"point-<id>"`` (cycled by id)."""
+POINT_PALETTE: list[str] = ["#9467bd", "#d62728", "#e377c2", "#8c564b", "#bcbd22", "#17becf", "#393b79", "#ad494a"]
+"""Palette of user Pareto points ``"point-<id>"`` (cycled by id): purple, red, pink, brown, olive,
+cyan, navy, dark red; none is a stage colour, neighbouring ids differ in hue. In the Pareto scatter
+each point also carries its id as text."""
+
+KIND_SYMBOLS: dict[str, str] = {
+    "init": "circle",
+    "pi": "square",
+    "theta": "triangle-up",
+    "e2log": "triangle-down",
+    "sis": "diamond",
+    "cop": "star",
+}
+"""Marker symbol of each stage in the Pareto scatter; user points are circles labelled with their id."""
+
+PARETO_SCALES: tuple[str, ...] = ("log", "linear", "normalised")
+"""Axis scales of :func:`pareto_figure`: log (F_E2LOG drawn as λ_min = −F_E2LOG), linear, and
+normalised by utopia (0) and nadir (1)."""
 
 COST_COLORS: dict[str, str] = {
     "sis": KIND_COLORS["sis"],
@@ -112,7 +133,21 @@ AXIS_TITLES: dict[str, str] = {
     "F_Theta": "F_Θ = ∫‖Θ‖ dt [(rev/s)²·s]",
     "F_E2LOG": "F_E2LOG = −λ_min [–]",
 }
+
 """Axis title of each objective (relative sensitivities, i.e. per unit of p/p_c; brief Sec. 5)."""
+
+LOG_AXIS_TITLES: dict[str, str] = {
+    "F_Pi": "F_Π = ∫‖Π_r‖ dt [m·s], log",
+    "F_Theta": "F_Θ = ∫‖Θ‖ dt [(rev/s)²·s], log",
+    "F_E2LOG": "λ_min = −F_E2LOG [–], log",
+}
+"""Axis titles of the log scale: F_E2LOG is negative, so its log axis shows λ_min = −F_E2LOG."""
+
+NORMALISED_AXIS_TITLES: dict[str, str] = {
+    "F_Pi": "F_Π normalised (utopia 0, nadir 1) [–]",
+    "F_Theta": "F_Θ normalised (utopia 0, nadir 1) [–]",
+    "F_E2LOG": "F_E2LOG normalised (utopia 0, nadir 1) [–]",
+}
 
 _OBJECTIVE_INDEX: dict[str, int] = {"F_Pi": 0, "F_Theta": 1, "F_E2LOG": 2}
 _COST_ORDER: list[str] = ["sis", "e2log", "cop", "U"]
@@ -247,21 +282,24 @@ def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]
             ``"sis"`` (U_SIS), ``"e2log"`` (F_E2LOG = −λ_min) and optionally ``"cop"`` (U_COP).
 
     Returns:
-        A figure with one subplot per kind (display order), and per recorded cost a filled 1σ band
-        trace followed by a mean line trace; a dotted line at 1 in each subplot. Every curve is
-        "smaller is better" (E2LOG as normalised 1/λ_min, see the module docstring).
+        A figure with one subplot per kind (display order) stacked in one column, each with its own
+        log y-axis (a cost that falls by 10 % and one that falls by 100× are both readable), and per
+        recorded cost a filled 1σ band trace followed by a mean line trace; a dotted line at 1 in
+        each subplot. Every curve is "smaller is better" (E2LOG as normalised 1/λ_min, see the
+        module docstring). The figure's height grows with the number of subplots
+        (:func:`convergence_aspect` gives the width-to-height ratio a viewer should use).
     """
     kinds = [k for k in sort_kinds(list(histories)) if len(histories[k]) > 0]
-    ncols = max(len(kinds), 1)
+    nrows = max(len(kinds), 1)
     fig = make_subplots(
-        rows=1,
-        cols=ncols,
+        rows=nrows,
+        cols=1,
         subplot_titles=[f"{kind_label(k)} optimisation" for k in kinds] or None,
-        shared_yaxes=False,
-        horizontal_spacing=0.06 if ncols > 1 else 0.0,
+        shared_xaxes=False,
+        vertical_spacing=min(0.35 / nrows, 0.12) if nrows > 1 else 0.0,
     )
     shown: set[str] = set()
-    for col, kind in enumerate(kinds, start=1):
+    for row, kind in enumerate(kinds, start=1):
         runs = histories[kind]
         for cost in _COST_ORDER:
             mean, std = convergence_statistics(runs, cost)
@@ -269,10 +307,12 @@ def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]
                 continue
             it = np.arange(mean.size, dtype=float)
             color = COST_COLORS[cost]
+            # on the log axis a band reaching zero or below is cut at a tenth of the mean
+            lower = np.where(mean - std > 0, mean - std, mean / 10.0)
             fig.add_trace(
                 go.Scatter(
                     x=np.concatenate([it, it[::-1]]),
-                    y=np.concatenate([mean + std, (mean - std)[::-1]]),
+                    y=np.concatenate([mean + std, lower[::-1]]),
                     fill="toself",
                     fillcolor=_rgba(color, 0.2),
                     line={"width": 0},
@@ -281,8 +321,8 @@ def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]
                     legendgroup=cost,
                     name=f"{COST_LABELS[cost]} ±1σ",
                 ),
-                row=1,
-                col=col,
+                row=row,
+                col=1,
             )
             fig.add_trace(
                 go.Scatter(
@@ -293,16 +333,37 @@ def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]
                     name=COST_LABELS[cost],
                     legendgroup=cost,
                     showlegend=cost not in shown,
-                    hovertemplate="iteration %{x}<br>mean %{y:.3f}<extra>" + kind_label(kind) + "</extra>",
+                    hovertemplate="iteration %{x}<br>%{y:.3g} × initial<extra>"
+                    + html.escape(f"{kind_label(kind)}: {COST_LABELS[cost]}")
+                    + "</extra>",
                 ),
-                row=1,
-                col=col,
+                row=row,
+                col=1,
             )
             shown.add(cost)
-        fig.add_hline(y=1.0, line={"dash": "dot", "color": "black", "width": 1}, row=1, col=col)
-        fig.update_xaxes(title_text="iteration [–]", row=1, col=col)
-    fig.update_yaxes(title_text="normalised cost [–] (smaller is better)", row=1, col=1)
-    return _compact_layout(fig, height=380)
+        fig.add_hline(y=1.0, line={"dash": "dot", "color": "black", "width": 1}, row=row, col=1)
+        values = [t.y for t in fig.data if t.mode == "lines" and t.xaxis == ("x" if row == 1 else f"x{row}")]
+        tickvals, ticktext = log_ticks(np.concatenate([np.asarray(v, float) for v in values] + [[1.0]]))
+        fig.update_yaxes(
+            type="log",
+            title_text="cost / initial [–]",
+            tickvals=tickvals or None,
+            ticktext=ticktext or None,
+            row=row,
+            col=1,
+        )
+    if kinds:
+        fig.update_xaxes(title_text="objective evaluation [–]", row=nrows, col=1)
+    fig.update_annotations(font={"size": 13}, xanchor="left", x=0.0)  # subplot titles, left-aligned
+    _compact_layout(fig, height=max(340, 120 + 200 * nrows))
+    fig.update_layout(margin={"l": 70, "r": 20, "t": 70, "b": 50})
+    return fig
+
+
+def convergence_aspect(n_subplots: int) -> float:
+    """Height / width of the convergence figure with ``n_subplots`` stacked subplots (for viewers
+    that size a figure by its width, like viser's ``add_plotly(aspect=...)``)."""
+    return float(min(0.45 + 0.42 * max(int(n_subplots), 1), 2.6))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -310,6 +371,11 @@ def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]
 # --------------------------------------------------------------------------------------------------
 def _level_title(level: float) -> str:
     return f"±{float(level) * 100:g} %"
+
+
+TRACKING_AXIS_TITLE = "time-averaged position error (1/T)∫‖r − r_d‖dt [m]"
+"""What paper Fig. 4 calls the positional mean integral error norm: the integral over the flight
+divided by its duration T, hence metres."""
 
 
 def tracking_box_figure(errors: Mapping[str, Mapping[float, np.ndarray]]) -> go.Figure:
@@ -352,7 +418,8 @@ def tracking_box_figure(errors: Mapping[str, Mapping[float, np.ndarray]]) -> go.
                 col=col,
             )
             shown.add(kind)
-    fig.update_yaxes(title_text="mean integral error norm [m]", rangemode="tozero")
+    fig.update_yaxes(title_text=TRACKING_AXIS_TITLE, rangemode="tozero")
+    fig.update_xaxes(tickangle=0)
     return _compact_layout(fig, height=400)
 
 
@@ -380,20 +447,101 @@ def estimation_box_figure(stds: Mapping[str, np.ndarray]) -> go.Figure:
                     boxpoints="outliers",
                     legendgroup=kind,
                     showlegend=col == 1,
-                    hovertemplate="σ/" + param + " = %{y:.3g}<extra>" + kind_label(kind) + "</extra>",
+                    hovertemplate="σ(" + param + ")/" + param + " = %{y:.3g}<extra>" + kind_label(kind) + "</extra>",
                 ),
                 row=1,
                 col=col,
             )
-        fig.update_yaxes(type="log", title_text=f"final relative std σ({param})/{param} [–]", row=1, col=col)
+        values = np.concatenate([np.asarray(stds[k], dtype=float).reshape(-1, 2)[:, col - 1] for k in kinds] or [[]])
+        tickvals, ticktext = log_ticks(values)
+        fig.update_yaxes(
+            type="log",
+            title_text=f"final relative std σ({param})/{param} [–]",
+            tickvals=tickvals or None,
+            ticktext=ticktext or None,
+            row=1,
+            col=col,
+        )
     return _compact_layout(fig, height=400)
+
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def _sci(value: float) -> str:
+    """``4.6×10⁻⁴``: two significant digits; plain for 0.01 ≤ |value| < 1000."""
+    if value == 0 or not np.isfinite(value):
+        return f"{value:g}"
+    if 1e-2 <= abs(value) < 1e3:
+        return f"{value:.2g}"
+    exponent = int(np.floor(np.log10(abs(value))))
+    mantissa = value / 10.0**exponent
+    if round(mantissa, 1) >= 10:
+        mantissa, exponent = mantissa / 10, exponent + 1
+    head = "" if abs(mantissa - 1.0) < 0.05 else f"{mantissa:.2g}×"
+    return f"{head}10{str(exponent).translate(_SUPERSCRIPT)}"
+
+
+def log_ticks(values: np.ndarray, n: int = 5) -> tuple[list[float], list[str]]:
+    """Tick positions and labels of a log axis over the positive finite ``values``.
+
+    Spanning a decade or more: one tick per decade (``10⁻³``); less: ``n`` geometrically spaced
+    values rounded to two significant digits (``4.6×10⁻⁴``). Plotly's own log ticks label the
+    in-between digits ("2", "5") and use SI prefixes ("455μ"), which read badly for a ratio.
+
+    Returns:
+        ``(tickvals, ticktext)``; both empty when no value is positive.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v) & (v > 0)]
+    if v.size == 0:
+        return [], []
+    lo, hi = float(np.log10(v.min())), float(np.log10(v.max()))
+    if hi - lo >= 1.0:
+        decades = range(int(np.floor(lo)), int(np.ceil(hi)) + 1)
+        step = max(1, int(np.ceil(len(decades) / 7)))
+        vals = [10.0**d for d in decades][::step]
+    else:
+        pad = max(0.02, 0.05 * (hi - lo))
+        raw = np.logspace(lo - pad, hi + pad, n) if hi > lo else np.array([10.0**lo])
+        vals = sorted({float(f"{x:.2g}") for x in raw})
+    return vals, [_sci(x) for x in vals]
 
 
 # --------------------------------------------------------------------------------------------------
 # Pareto scatter and time series
 # --------------------------------------------------------------------------------------------------
-def _objective_hover(label: str, F: np.ndarray) -> str:
-    return f"<b>{html.escape(label)}</b><br>F_Π = {F[0]:.4g}<br>F_Θ = {F[1]:.4g}<br>F_E2LOG = {F[2]:.4g}"
+def _fmt_weights(w) -> str:
+    return "–" if w is None else "(" + ", ".join(f"{float(v):.2f}" for v in w) + ")"
+
+
+def _objective_hover(label: str, F: np.ndarray, weights=None, rho: float | None = None) -> str:
+    head = f"<b>{html.escape(label)}</b>"
+    if weights is not None:
+        head += f"<br>w = {_fmt_weights(weights)}"
+    if rho is not None:
+        head += f", ρ = {float(rho):.2g}"
+    return (
+        f"{head}<br>F_Π = {F[0]:.4g} m·s<br>F_Θ = {F[1]:.4g} (rev/s)²·s<br>F_E2LOG = {F[2]:.4g} (λ_min = {-F[2]:.4g})"
+    )
+
+
+def _pareto_transform(scale: str, utopia, nadir):
+    """``f(F (n, 3)) -> (n, 3)`` drawn coordinates of a scale, NaN where the scale cannot draw a value."""
+    if scale == "linear":
+        return lambda F: np.asarray(F, dtype=float)
+    if scale == "log":
+
+        def to_log(F):
+            G = np.asarray(F, dtype=float) * np.array([1.0, 1.0, -1.0])  # λ_min = −F_E2LOG
+            return np.where(G > 0, G, np.nan)
+
+        return to_log
+    if utopia is None or nadir is None:
+        raise ValueError("scale 'normalised' needs the utopia and the nadir")
+    u, n = np.asarray(utopia, dtype=float), np.asarray(nadir, dtype=float)
+    span = np.where(np.abs(n - u) > 1e-300, n - u, 1.0)
+    return lambda F: (np.asarray(F, dtype=float) - u) / span
 
 
 def pareto_figure(
@@ -401,85 +549,137 @@ def pareto_figure(
     utopia: np.ndarray | None,
     nadir: np.ndarray | None,
     axes: tuple[str, str] = ("F_Pi", "F_E2LOG"),
+    scale: str = "linear",
 ) -> go.Figure:
     """Scatter of computed trajectories in objective space, with the utopia and nadir points.
 
     Args:
         points: mappings with ``"label"`` (str), ``"kind"`` (str), ``"F"`` (3,) = (F_Π, F_Θ, F_E2LOG)
-            and optionally ``"id"`` (int).
-        utopia: (3,) utopia point F^O (star marker), or None.
-        nadir: (3,) nadir point F^N (x marker), or None.
+            and optionally ``"id"`` (int), ``"weights"`` (3,), ``"rho"`` (float), ``"infeasible"``
+            (the reason, str; such a point is drawn grey with an x and is no candidate).
+        utopia: (3,) utopia point F^O (best value of each objective on its own; star marker), or None.
+        nadir: (3,) nadir point F^N (worst value of each objective over the single-objective
+            optima; x marker), or None.
         axes: the two objectives on (x, y), from ``"F_Pi"``, ``"F_Theta"``, ``"F_E2LOG"``.
+        scale: ``"linear"``; ``"log"`` (both axes logarithmic, F_E2LOG drawn as λ_min = −F_E2LOG;
+            values ≤ 0 cannot be drawn and are counted in a note); ``"normalised"``
+            ((F − F^O)/(F^N − F^O): utopia at 0, nadir at 1; needs both).
 
     Returns:
-        A figure with one marker trace per kind (display order), then the utopia and nadir traces.
-        In a kind's trace, ``customdata[i]`` is the i-th point's ``id`` (None without one), for click
-        selection; hover shows the label and all three objectives. A point dominated by another
-        point of ``points`` (:func:`cop_app.tchebycheff.dominators`) is drawn as an open circle and
-        its hover names the dominating points.
+        A figure with one marker trace per stage kind (display order, symbol :data:`KIND_SYMBOLS`),
+        one trace "Pareto points (id)" with every user point (a circle in its own colour, its id
+        as text), then the utopia and nadir traces. ``customdata[i]`` is the i-th point's ``id``
+        (None without one); hover shows the label, w, ρ and all three objectives with units. A point
+        dominated by another point of ``points`` (:func:`cop_app.tchebycheff.dominators`) is drawn
+        open and its hover names the dominating points.
 
     Raises:
-        ValueError: an unknown axis name or a point whose ``F`` is not of shape (3,).
+        ValueError: an unknown axis name or scale, a point whose ``F`` is not of shape (3,), or
+            ``"normalised"`` without utopia and nadir.
     """
     for a in axes:
         if a not in _OBJECTIVE_INDEX:
             raise ValueError(f"axes: unknown objective {a!r}, allowed {sorted(_OBJECTIVE_INDEX)}")
+    if scale not in PARETO_SCALES:
+        raise ValueError(f"scale: unknown {scale!r}, allowed {list(PARETO_SCALES)}")
     ix, iy = _OBJECTIVE_INDEX[axes[0]], _OBJECTIVE_INDEX[axes[1]]
-    groups: dict[str, list[int]] = {}  # kind -> indices into points
+    transform = _pareto_transform(scale, utopia, nadir)
+    groups: dict[str, list[int]] = {}  # stage kind, or "points" for every user point -> indices
     for i, p in enumerate(points):
         F = np.asarray(p["F"], dtype=float)
         if F.shape != (3,):
             raise ValueError(f"point {p.get('label', '?')!r}: F must have shape (3,), got {F.shape}")
-        groups.setdefault(str(p["kind"]), []).append(i)
+        kind = str(p["kind"])
+        groups.setdefault("points" if _POINT_RE.match(kind) else kind, []).append(i)
 
     fig = go.Figure()
     # dominated points (by any other point shown, in all three objectives) are drawn hollow
     dominators = tch.dominators([p["F"] for p in points])
-    for kind in sort_kinds(list(groups)):
-        pts = [points[i] for i in groups[kind]]
-        doms = [[str(points[a]["label"]) for a in dominators[i]] for i in groups[kind]]
+    hidden = 0
+    order = [k for k in sort_kinds([g for g in groups if g != "points"])] + (["points"] if "points" in groups else [])
+    for group in order:
+        idx = groups[group]
+        pts = [points[i] for i in idx]
+        doms = [[str(points[a]["label"]) for a in dominators[i]] for i in idx]
         Fs = np.array([np.asarray(p["F"], dtype=float) for p in pts])
-        name = kind_label(kind) if kind in KIND_LABELS or len(pts) != 1 else str(pts[0]["label"])
-        hover = [_objective_hover(str(p["label"]), F) for p, F in zip(pts, Fs, strict=True)]
-        hover = [
-            h + (f"<br><i>dominated by {html.escape(', '.join(d))}</i>" if d else "")
-            for h, d in zip(hover, doms, strict=True)
-        ]
+        XY = transform(Fs)[:, [ix, iy]]
+        hidden += int(np.sum(~np.all(np.isfinite(XY), axis=1)))
+        bad = [p.get("infeasible") for p in pts]
+        colours = ["#b0b0b0" if b else kind_color(str(p["kind"])) for p, b in zip(pts, bad, strict=True)]
+        base = "circle" if group == "points" else KIND_SYMBOLS.get(group, "circle")
+        symbols = ["x-thin-open" if b else (base + "-open" if d else base) for d, b in zip(doms, bad, strict=True)]
+        hover = []
+        for p, F, d, b in zip(pts, Fs, doms, bad, strict=True):
+            h = _objective_hover(str(p["label"]), F, p.get("weights"), p.get("rho"))
+            if d:
+                h += f"<br><i>dominated by {html.escape(', '.join(d))}</i>"
+            if b:
+                h += f"<br><b>infeasible:</b> {html.escape(str(b))}"
+            hover.append(h)
+        is_points = group == "points"
+        name = "points (id)" if is_points else kind_label(group)
         fig.add_trace(
             go.Scatter(
-                x=Fs[:, ix],
-                y=Fs[:, iy],
-                mode="markers",
+                x=XY[:, 0],
+                y=XY[:, 1],
+                mode="markers+text" if is_points else "markers",
                 name=name,
+                text=[str(p.get("id", "")) for p in pts] if is_points else None,
+                textposition="top center",
+                textfont={"size": 10, "color": colours},
                 marker={
-                    "color": kind_color(kind),
-                    "size": 11,
-                    "symbol": ["circle-open" if d else "circle" for d in doms],
-                    "line": {"color": [kind_color(kind) if d else "white" for d in doms], "width": 1},
+                    "color": colours,
+                    "size": 10 if is_points else 13,
+                    "symbol": symbols,
+                    "line": {"color": colours, "width": 1.5},
                 },
                 customdata=[int(p["id"]) if p.get("id") is not None else None for p in pts],
                 hovertext=hover,
                 hoverinfo="text",
             )
         )
-    for ref, label, symbol in ((utopia, "utopia F^O", "star"), (nadir, "nadir F^N", "x")):
+    for ref, label, symbol in (
+        (utopia, "utopia (best of each objective)", "star"),
+        (nadir, "nadir (worst of the single-objective optima)", "x"),
+    ):
         if ref is None:
             continue
         F = np.asarray(ref, dtype=float).ravel()
+        XY = transform(F[None, :])[0]
         fig.add_trace(
             go.Scatter(
-                x=[F[ix]],
-                y=[F[iy]],
+                x=[XY[ix]],
+                y=[XY[iy]],
                 mode="markers",
-                name=label,
-                marker={"symbol": symbol, "size": 15, "color": "black"},
+                name=label.split(" (")[0],
+                marker={"symbol": symbol + "-open", "size": 15, "color": "black", "line": {"width": 2}},
                 hovertext=[_objective_hover(label, F)],
                 hoverinfo="text",
             )
         )
-    fig.update_xaxes(title_text=AXIS_TITLES[axes[0]])
-    fig.update_yaxes(title_text=AXIS_TITLES[axes[1]])
-    return _compact_layout(fig, height=420)
+    titles = {"linear": AXIS_TITLES, "log": LOG_AXIS_TITLES, "normalised": NORMALISED_AXIS_TITLES}[scale]
+    axis_type = "log" if scale == "log" else "linear"
+    fig.update_xaxes(title_text=titles[axes[0]], type=axis_type, exponentformat="power")
+    fig.update_yaxes(title_text=titles[axes[1]], type=axis_type, exponentformat="power")
+    if hidden:
+        fig.add_annotation(
+            text=f"{hidden} point(s) with a value ≤ 0 cannot be drawn on a log axis: choose linear",
+            showarrow=False,
+            xref="paper",
+            yref="paper",
+            x=0.0,
+            y=0.0,
+            xanchor="left",
+            yanchor="bottom",
+            font={"size": 11, "color": "#a33"},
+        )
+    _compact_layout(fig, height=420)
+    fig.update_layout(
+        modebar={"orientation": "v"},
+        margin={"l": 70, "r": 40, "t": 70, "b": 55},
+        legend={"font": {"size": 11}, "itemwidth": 30, "tracegroupgap": 2},
+    )
+    return fig
 
 
 def timeseries_figure(t: np.ndarray, series: Mapping[str, np.ndarray], title: str, yaxis: str) -> go.Figure:

@@ -95,7 +95,14 @@ def test_convergence_figure_known_statistics() -> None:
     )
     assert [s.y0 for s in fig.layout.shapes] == [1.0, 1.0, 1.0]
     assert all(s.line.dash == "dot" for s in fig.layout.shapes)
-    _assert_compact_white(fig)
+    # stacked in one column (titles cannot run together), each subplot its own log y-axis with a unit
+    assert fig.layout.xaxis.domain == fig.layout.xaxis3.domain
+    assert fig.layout.yaxis.domain[0] > fig.layout.yaxis2.domain[1] > fig.layout.yaxis3.domain[1]
+    for axis in (fig.layout.yaxis, fig.layout.yaxis2, fig.layout.yaxis3):
+        assert axis.type == "log" and axis.title.text == "cost / initial [–]"
+    assert fig.layout.template == pio.templates["plotly_white"]
+    assert fig.layout.height >= 120 + 200 * 3
+    assert plots.convergence_aspect(5) > plots.convergence_aspect(1)
 
 
 def test_convergence_mean_starts_at_one_on_random_runs() -> None:
@@ -151,30 +158,109 @@ def test_pareto_figure_customdata_axes_and_references() -> None:
     points = [
         {"label": "COP", "kind": "cop", "F": np.array([1.0, 2.0, -3.0]), "id": 7},
         {"label": "INIT", "kind": "init", "F": np.array([4.0, 5.0, -1.0]), "id": 1},
-        {"label": "w=(.2,.3,.5)", "kind": "point-12", "F": np.array([2.0, 2.5, -2.0]), "id": 12},
+        {
+            "label": "Point 12",
+            "kind": "point-12",
+            "F": np.array([2.0, 2.5, -2.0]),
+            "id": 12,
+            "weights": (0.2, 0.3, 0.5),
+            "rho": 1e-3,
+        },
+        {"label": "Point 13", "kind": "point-13", "F": np.array([0.5, 2.5, -2.0]), "id": 13},
         {"label": "no id", "kind": "cop", "F": np.array([1.5, 2.5, -2.5])},
     ]
     utopia, nadir = np.array([0.5, 1.0, -4.0]), np.array([5.0, 6.0, -0.5])
     fig = plots.pareto_figure(points, utopia, nadir, axes=("F_Theta", "F_E2LOG"))
-    assert [t.name for t in fig.data] == ["INIT", "COP", "w=(.2,.3,.5)", "utopia F^O", "nadir F^N"]
+    assert [t.name for t in fig.data] == ["INIT", "COP", "points (id)", "utopia", "nadir"]
     cop = fig.data[1]
     assert list(cop.customdata) == [7, None]
     np.testing.assert_allclose(cop.x, [2.0, 2.5])
     np.testing.assert_allclose(cop.y, [-3.0, -2.5])
-    assert list(fig.data[2].customdata) == [12]
-    assert fig.data[2].marker.color in plots.POINT_PALETTE
-    assert all(s in cop.hovertext[0] for s in ("F_Π = 1", "F_Θ = 2", "F_E2LOG = -3"))
-    # COP (1, 2, -3) dominates every other point: those are drawn open and name it
-    assert list(cop.marker.symbol) == ["circle", "circle-open"]
+    user = fig.data[2]
+    assert list(user.customdata) == [12, 13] and list(user.text) == ["12", "13"]  # one legend entry, ids as text
+    assert list(user.marker.color) == [plots.kind_color("point-12"), plots.kind_color("point-13")]
+    assert plots.kind_color("point-12") != plots.kind_color("point-13")
+    assert all(c in plots.POINT_PALETTE for c in user.marker.color)
+    assert all(s in cop.hovertext[0] for s in ("F_Π = 1 m·s", "F_Θ = 2 (rev/s)²·s", "F_E2LOG = -3"))
+    assert "w = (0.20, 0.30, 0.50), ρ = 0.001" in user.hovertext[0]  # hover with w and rho
+    # COP (1, 2, -3) dominates INIT, point 12 and the second COP row; point 13 (F_Π 0.5) is not dominated
+    assert list(cop.marker.symbol) == ["star", "star-open"]
     assert "dominated" not in cop.hovertext[0] and "dominated by COP" in cop.hovertext[1]
-    assert list(fig.data[0].marker.symbol) == ["circle-open"] and list(fig.data[2].marker.symbol) == ["circle-open"]
-    assert fig.data[3].marker.symbol == "star" and fig.data[4].marker.symbol == "x"
+    assert list(fig.data[0].marker.symbol) == ["circle-open"] and list(user.marker.symbol) == ["circle-open", "circle"]
+    assert fig.data[3].marker.symbol == "star-open" and fig.data[4].marker.symbol == "x-open"
     assert (fig.data[3].x[0], fig.data[3].y[0]) == (1.0, -4.0)
     assert fig.layout.xaxis.title.text.startswith("F_Θ")
     _assert_compact_white(fig)
     assert len(plots.pareto_figure(points, None, None).data) == 3
     with pytest.raises(ValueError, match="F_Lambda"):
         plots.pareto_figure(points, None, None, axes=("F_Pi", "F_Lambda"))
+    with pytest.raises(ValueError, match="scale"):
+        plots.pareto_figure(points, utopia, nadir, scale="symlog")
+    with pytest.raises(ValueError, match="utopia"):
+        plots.pareto_figure(points, None, None, scale="normalised")
+
+
+def test_pareto_figure_log_and_normalised_scales() -> None:
+    points = [
+        {"label": "COP", "kind": "cop", "F": np.array([1.0, 2.0, -3.0])},
+        {"label": "E2LOG", "kind": "e2log", "F": np.array([8.0, 9.0, 0.5])},  # λ_min < 0: not on a log axis
+        {
+            "label": "Point 2",
+            "kind": "point-2",
+            "F": np.array([2.0, 4.0, -2.0]),
+            "id": 2,
+            "infeasible": "tilt_max_deg: 50° > 45°",
+        },
+    ]
+    utopia, nadir = np.array([0.5, 1.0, -4.0]), np.array([8.0, 9.0, 0.5])
+    fig = plots.pareto_figure(points, utopia, nadir, scale="log")
+    assert fig.layout.xaxis.type == "log" and fig.layout.yaxis.type == "log"
+    assert fig.layout.yaxis.title.text.startswith("λ_min = −F_E2LOG")
+    cop = next(t for t in fig.data if t.name == "COP")
+    assert (cop.x[0], cop.y[0]) == (1.0, 3.0)  # E2LOG drawn as λ_min = −F_E2LOG
+    e2 = next(t for t in fig.data if t.name == "E2LOG")
+    assert np.isnan(e2.y[0])
+    assert any("1 point(s) with a value ≤ 0" in a.text for a in fig.layout.annotations)
+    user = next(t for t in fig.data if t.name == "points (id)")
+    assert list(user.marker.symbol) == ["x-thin-open"] and "infeasible" in user.hovertext[0]
+    norm = plots.pareto_figure(points, utopia, nadir, scale="normalised")
+    ref = {t.name: (t.x[0], t.y[0]) for t in norm.data if t.name in ("utopia", "nadir")}
+    assert ref == {"utopia": (0.0, 0.0), "nadir": (1.0, 1.0)}
+    cop = next(t for t in norm.data if t.name == "COP")
+    np.testing.assert_allclose([cop.x[0], cop.y[0]], [(1.0 - 0.5) / 7.5, (-3.0 + 4.0) / 4.5])
+
+
+@pytest.mark.parametrize("lo, hi", [(3e-4, 6e-4), (1e-5, 3e-2), (0.02, 0.05), (2.0, 2.0)])
+def test_log_ticks_cover_the_data_with_readable_labels(lo, hi) -> None:
+    values = np.geomspace(lo, hi, 17)
+    tickvals, ticktext = plots.log_ticks(np.concatenate([values, [0.0, -1.0, np.nan]]))
+    assert len(tickvals) == len(ticktext) >= 1
+    assert all("μ" not in t and "e" not in t for t in ticktext)  # no SI prefixes, no "1e-3"
+    sup = str.maketrans("⁻⁰¹²³⁴⁵⁶⁷⁸⁹", "-0123456789")
+
+    def parse(text: str) -> float:  # independent reading of "4.6×10⁻⁴", "10⁻³", "0.03"
+        if "10" in text and "×" in text:
+            m, e = text.split("×10")
+            return float(m) * 10.0 ** int(e.translate(sup))
+        if text.startswith("10") and len(text) > 2 and not text[2].isdigit():
+            return 10.0 ** int(text[2:].translate(sup))
+        return float(text)
+
+    np.testing.assert_allclose([parse(t) for t in ticktext], tickvals, rtol=0.06)
+    if hi / lo >= 10:
+        assert all(abs(np.log10(v) - round(np.log10(v))) < 1e-9 for v in tickvals)  # decades only
+        assert min(tickvals) <= lo * 10 and max(tickvals) >= hi / 10
+    else:
+        assert min(tickvals) <= lo * 1.1 and max(tickvals) >= hi / 1.1  # spans the data
+    assert plots.log_ticks(np.array([0.0, -2.0])) == ([], [])
+
+
+def test_estimation_and_tracking_axes_say_what_they_show() -> None:
+    rng = np.random.default_rng(3)
+    fig = plots.estimation_box_figure({"cop": rng.uniform(4e-4, 5e-4, (10, 2))})
+    assert fig.layout.yaxis.tickvals and all("μ" not in t for t in fig.layout.yaxis.ticktext)
+    track = plots.tracking_box_figure({"cop": {0.01: rng.uniform(0, 0.1, 5)}})
+    assert track.layout.yaxis.title.text == plots.TRACKING_AXIS_TITLE and "(1/T)" in plots.TRACKING_AXIS_TITLE
 
 
 # ----------------------------------------------------------------------------------------- timeseries
