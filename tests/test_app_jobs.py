@@ -193,7 +193,7 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
     """The 3-D Pareto scatter: a sphere per point at (F - F^O)/(F^N - F^O); a click selects it."""
     import viser
 
-    from cop_app.app.scene import PARETO_SIZE, SceneView
+    from cop_app.app.scene import PARETO_SIZE, SceneView, pareto_origin
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
@@ -204,7 +204,8 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
         view.draw_pareto(problem, points, plan.utopia, plan.nadir, None, studio.select)
         assert set(points) <= set(view.pareto)
         t = problem.trajectory
-        origin = np.array([t.box_position_high[0] + 1.0, t.box_position_low[1], 0.0])
+        origin = pareto_origin(problem)
+        assert origin[0] > t.box_position_high[0]  # beside the admissible box, not inside it
         pi_pos = (np.asarray(view.pareto["pi"].position) - origin) / PARETO_SIZE
         assert pi_pos[0] == pytest.approx(0.0, abs=1e-6)  # the Pi-optimal point defines F_Pi's utopia
         e2_pos = (np.asarray(view.pareto["e2log"].position) - origin) / PARETO_SIZE
@@ -216,6 +217,14 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
             problem, {**points, "point-999": points["cop"] + 1.0}, plan.utopia, plan.nadir, None, studio.select
         )
         assert view.pareto["point-999"].wireframe and not view.pareto["cop"].wireframe
+        # the inset's lines are in screen pixels (world units drew 1.5 m wide lines: a grey blob)
+        assert view.pareto["_axes"].thickness_units == "screen" and view.pareto["_axes"].thickness <= 3
+        # an infeasible point is grey; the selection is larger and labelled
+        view.draw_pareto(problem, points, plan.utopia, plan.nadir, "sis", studio.select, frozenset({"pi"}))
+        assert tuple(view.pareto["pi"].color) == (170, 170, 170)
+        assert view.pareto["sis"].radius > view.pareto["cop"].radius and view.pareto["_selected"].text == "SIS"
+        view.draw_pareto(problem, {}, None, None, None, studio.select)  # a new problem clears it
+        assert not view.pareto
     finally:
         server.stop()
 
@@ -245,3 +254,94 @@ def test_points_table_marks_a_dominated_point_and_names_the_dominating_one(studi
     assert "COP" in by.split(", ")
     cop_row = next(r for label, r in rows.items() if label.startswith("COP"))
     assert "Point 999" not in (re.search(r'title="dominated by ([^"]*)"', cop_row) or [None, ""])[1]
+
+
+# ------------------------------------------------------------------------------- pure app helpers
+@pytest.mark.parametrize(
+    "texts, message",
+    [
+        (["abc", "1", "0.5", "0"], "target x: 'abc' is not a number; allowed [-1, 3] m"),
+        (["1", "-", "0.5", "0"], "target y: '-' is not a number; allowed [-1, 3] m"),
+        (["1", "1", "", "0"], "target z: empty; enter a number, allowed [-1, 2] m"),
+        (["1", "1", "0.5", "9"], "target yaw: 9 rad is outside the admissible box, allowed [-3.14159, 3.14159] rad"),
+        (["1", "1", "nan", "0"], "target z: 'nan' is not a finite number; allowed [-1, 2] m"),
+    ],
+)
+def test_parse_target_names_the_field_and_its_range(texts, message):
+    from cop_app.app.controller import parse_target
+    from cop_app.config import load_preset
+
+    t = load_preset("demo").trajectory
+    target, error = parse_target(texts, t.box_position_low, t.box_position_high)
+    assert target is None and error == message
+    assert error.count("target") == 1  # the old message said "target:" twice
+    ok, none = parse_target([" 1.5", "1", "0.5 ", "-0.25"], t.box_position_low, t.box_position_high)
+    assert none == "" and ok.tolist() == [1.5, 1.0, 0.5, -0.25]
+
+
+def test_a_bad_target_text_changes_nothing(studio):
+    key = studio.state.problem_key
+    assert studio.apply_target_texts(["abc", "1", "0.5", "0"]).startswith("target x:")
+    assert studio.state.problem_key == key and "abc" in studio.state.target_error
+    assert studio.check_target_texts(["1.5", "1", "0.5", "0.5"])[1] == ""
+    assert studio.state.target_error == ""
+
+
+def test_fit_camera_keeps_every_corner_in_the_view():
+    """Project the box corners through the pinhole camera that fit_camera returns (independent oracle)."""
+    from cop_app.app.scene import fit_camera
+
+    lo, hi = np.array([-1.0, -1.0, -1.0]), np.array([5.6, 3.0, 2.0])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    for aspect in (0.55, 1.0, 1.8):
+        fov = np.radians(50.0)
+        position, look_at = fit_camera(lo, hi, fov, aspect)
+        forward = (look_at - position) / np.linalg.norm(look_at - position)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, forward)
+        rel = corners - position
+        depth = rel @ forward
+        assert np.all(depth > 0)
+        x = (rel @ right) / depth / (np.tan(fov / 2) * aspect)
+        y = (rel @ up) / depth / np.tan(fov / 2)
+        assert np.all(np.abs(x) <= 1.0) and np.all(np.abs(y) <= 1.0)
+        assert max(np.abs(x).max(), np.abs(y).max()) > 0.45  # and fills a fair part of it
+
+
+def test_tube_rings_are_capped_and_marked():
+    from cop_app.app.scene import RING_SIDES, tube_segments
+
+    r = np.column_stack([np.linspace(0, 2, 50), np.zeros(50), np.ones(50)])
+    radius = np.where(np.arange(50) < 25, 0.1, 5.0)
+    segs, capped = tube_segments(r, radius, max_radius=0.3, return_capped=True)
+    assert segs.shape[0] == capped.shape[0]
+    ring = segs[:RING_SIDES]  # the first ring: radius 0.1 about r[0]
+    np.testing.assert_allclose(np.linalg.norm(ring[:, 0] - r[0], axis=1), 0.1, rtol=1e-5)
+    widest = np.linalg.norm(segs[..., 1:] - r[0, 1:], axis=-1).max()
+    assert widest <= 0.3 + 1e-5  # nothing drawn wider than the cap
+    assert capped.any() and not capped[:RING_SIDES].any()
+
+
+def test_points_csv_and_delete_a_point(studio):
+    import csv
+    import io
+
+    from cop_app.app.panels import points_csv
+
+    assert studio.request_point((0.5, 0.25, 0.25), 1e-4)
+    assert studio.jobs.wait_idle(120)
+    name = list(studio.state.points)[-1]
+    with studio.state.lock:
+        rows = list(csv.DictReader(io.StringIO(points_csv(studio.state))))
+        F = studio.state.points[name].F
+    row = next(r for r in rows if r["name"] == name)
+    np.testing.assert_array_equal([float(row[k]) for k in ("F_pi_m_s", "F_theta_rev2_s", "F_e2log")], F)
+    assert float(row["w_pi"]) == 0.5 and float(row["rho"]) == 1e-4
+    assert {r["name"] for r in rows} >= set(STAGES)
+    point_id = studio.state.points[name].point_id
+    assert studio.delete_point(name) == ""
+    assert name not in studio.state.points and name not in studio.state.trajectories
+    assert studio.store.get_point(point_id) is None
+    assert studio.state.selected != name
+    assert "not a stored point" in studio.delete_point("cop")  # stages cannot be deleted

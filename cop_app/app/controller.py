@@ -44,13 +44,55 @@ log = logging.getLogger(__name__)
 WARM_UP_DELAY_S = 4.0
 """Workers are started this long after the server (a page load needs the CPUs first)."""
 WARM_UP_STAGGER_S = 0.5
-AUTO_DEBOUNCE_S = 0.6
-"""A weight or ρ change computes a point once the slider rested this long (coalesces a drag)."""
+AUTO_DEBOUNCE_S = 1.0
+"""A weight or ρ change computes a point once the slider rested this long (coalesces a drag: on two
+busy cores a drag's updates reached the server up to 0.7 s apart, and 0.6 s started four points)."""
+TICK_S = 1.0
+"""While a job runs, the status (its elapsed time) is redrawn this often."""
+TARGET_FIELDS = ("x", "y", "z", "yaw")
+TARGET_UNITS = ("m", "m", "m", "rad")
 
 PARTS = ("problem", "status", "progress", "points", "selection", "scene", "plots", "weights", "error")
 """Parts of the page a change can concern (the listeners redraw only those)."""
 
 Listener = Callable[[set[str]], None]
+
+
+def parse_target(texts, box_low, box_high) -> tuple[np.ndarray | None, str]:
+    """The target typed in the four fields (x, y, z [m], yaw [rad]), validated against the box.
+
+    Returns ``(target (4,), "")``, or ``(None, error)`` with a one-line error naming the first bad
+    field and its allowed range (an empty field, text that is not a number, a value outside the
+    admissible box).
+    """
+    values = []
+    for i, (axis, unit, text) in enumerate(zip(TARGET_FIELDS, TARGET_UNITS, texts, strict=True)):
+        lo, hi = float(box_low[i]), float(box_high[i])
+        allowed = f"allowed [{lo:g}, {hi:g}] {unit}"
+        raw = str(text).strip()
+        if not raw:
+            return None, f"target {axis}: empty; enter a number, {allowed}"
+        try:
+            v = float(raw)
+        except ValueError:
+            return None, f"target {axis}: {raw!r} is not a number; {allowed}"
+        if not np.isfinite(v):
+            return None, f"target {axis}: {raw!r} is not a finite number; {allowed}"
+        if not lo <= v <= hi:
+            return None, f"target {axis}: {v:g} {unit} is outside the admissible box, {allowed}"
+        values.append(v)
+    return np.asarray(values, dtype=float), ""
+
+
+def infeasible_reason(stage: StageResult) -> str:
+    """Why a result is no candidate ("" if it is one): status infeasible (the violated envelope
+    limits, from the optimiser's message) or another unusable status."""
+    res = stage.result
+    if res.status == "infeasible":
+        return res.message or "infeasible: a flight-envelope limit is violated"
+    if not res.ok:
+        return f"{res.status}: {res.message}" if res.message else res.status
+    return ""
 
 
 def _trajectory_blob(name: str) -> str:
@@ -79,6 +121,9 @@ class Studio:
         self.state: AppState = self._read_problem(load_preset(preset), None, previous=None)
         self._after_load()
         self._warm_timer: threading.Timer | None = None
+        self._closed = threading.Event()
+        self._ticker = threading.Thread(target=self._tick, name="cop-status-tick", daemon=True)
+        self._ticker.start()
         if warm_up:  # later, so that spawning the workers does not compete with the first page load
             self._warm_timer = threading.Timer(WARM_UP_DELAY_S, self._warm_up, args=(workers,))
             self._warm_timer.daemon = True
@@ -101,6 +146,14 @@ class Studio:
                 )
             except RuntimeError:  # already shut down
                 return
+
+    def _tick(self) -> None:
+        """Redraw the status once a second while a job runs (its elapsed time, the compile note)."""
+        while not self._closed.wait(TICK_S):
+            with self.state.lock:
+                running = any(js.state in ("started", "running") for js in self.state.jobs.values())
+            if running:
+                self.notify("status")
 
     # ------------------------------------------------------------------ listeners
     def subscribe(self, listener: Listener) -> None:
@@ -220,6 +273,24 @@ class Studio:
             name = self.state.preset_name
         return self.load_problem(name, np.asarray(target, dtype=float))
 
+    def check_target_texts(self, texts) -> tuple[np.ndarray | None, str]:
+        """Validate the four target fields as typed; the error (or "") is shown by the problem panel."""
+        with self.state.lock:
+            t = self.state.preset.trajectory
+            target, error = parse_target(texts, t.box_position_low, t.box_position_high)
+            changed = self.state.target_error != error
+            self.state.target_error = error
+        if changed:
+            self.notify("problem")
+        return target, error
+
+    def apply_target_texts(self, texts) -> str:
+        """Apply the typed target if every field is valid; otherwise nothing changes (the error shows)."""
+        target, error = self.check_target_texts(texts)
+        if target is None:
+            return error
+        return self.set_target(target)
+
     # ------------------------------------------------------------------ choices
     def select(self, name: str) -> None:
         with self.state.lock:
@@ -227,8 +298,32 @@ class Studio:
                 return
             self.state.selected = name
             self.state.selected_by_user = True
-        self.notify("selection", "scene", "plots", "points")
+            self.state.message = ""  # it spoke of the previous selection or point
+        self.notify("selection", "scene", "plots", "points", "status")
         self.request_evaluations()
+
+    def delete_point(self, name: str) -> str:
+        """Delete a user point from the store and the dashboard; returns an error text or ""."""
+        with self.state.lock:
+            stage = self.state.points.get(name)
+            if stage is None or stage.point_id is None:
+                return f"delete: {name!r} is not a stored point (only user points can be deleted)"
+            point_id = stage.point_id
+        try:
+            self.store.delete_point(point_id)
+        except StoreError as exc:
+            self._fail(str(exc))
+            return str(exc)
+        with self.state.lock:
+            for table in (self.state.points, self.state.trajectories, self.state.evaluations):
+                table.pop(name, None)
+            self.state.shown.discard(name)
+            if self.state.selected == name:
+                self.state.selected = next((n for n in ("cop", "sis", "init") if n in self.state.stages), None)
+                self.state.selected_by_user = False
+            self.state.message = f"Deleted {kind_label(name)}."
+        self.notify("points", "selection", "scene", "plots", "status")
+        return ""
 
     def set_shown(self, name: str, shown: bool) -> None:
         with self.state.lock:
@@ -284,9 +379,11 @@ class Studio:
 
     def request_plan(self) -> None:
         """The full pipeline for the current problem (stages in the store are not recomputed)."""
+        compiling = not self._compiled(self.state.problem)
         with self.state.lock:
             problem, key = self.state.problem, self.state.problem_key
             self.state.error = ""
+            self.state.compiling = compiling
             if self.state.plan is None:
                 self.state.message = "Planning: each stage is stored as soon as it finishes."
         self.notify("status")
@@ -315,6 +412,7 @@ class Studio:
             if msg[0] == "progress" and self._is_current(key):
                 _, stage, evaluation, cost = msg
                 with self.state.lock:
+                    self.state.compiling = False  # optimising: the library is built
                     self.state.progress[stage] = StageProgress(max(evaluation, 0), cost, evaluation == -1)
                 self.notify("progress")
             elif msg[0] == "stage":
@@ -522,6 +620,10 @@ class Studio:
         if result is None:
             self._fail(f"export: no trajectory {name!r}")
             return False
+        reason = infeasible_reason(result)
+        if reason:
+            self._fail(f"export: {kind_label(name)} is not a usable plan ({reason}); select a feasible one")
+            return False
         self.jobs.run(
             JobSpec(
                 worker_fns.run_export,
@@ -550,7 +652,11 @@ class Studio:
             if event.what == "pool-replaced":
                 self.state.message = "A worker process died; the worker pool was restarted."
             elif event.kind != "pool":
-                self.state.jobs[event.kind] = JobStatus(event.what, event.label or event.message)
+                previous = self.state.jobs.get(event.kind)
+                started = time.monotonic() if event.what == "started" or previous is None else previous.started_at
+                self.state.jobs[event.kind] = JobStatus(event.what, event.label or event.message, started)
+                if event.kind == "plan" and event.what in ("done", "failed", "cancelled"):
+                    self.state.compiling = False
                 if event.what == "failed":
                     self.state.error = event.message
                 ended = event.what in ("done", "failed", "cancelled")
@@ -562,6 +668,7 @@ class Studio:
 
     def close(self) -> None:
         """Stop the workers and close the store."""
+        self._closed.set()
         if self._warm_timer is not None:
             self._warm_timer.cancel()
         self.jobs.shutdown()

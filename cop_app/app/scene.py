@@ -26,7 +26,7 @@ import viser
 
 from cop_app import tchebycheff as tch
 from cop_app.config import data_dir
-from cop_app.plots import kind_color
+from cop_app.plots import kind_color, kind_label
 
 GLB_PATH = data_dir("static") / "quadrotor.glb"
 ANIMATION_HZ = 25.0
@@ -87,10 +87,24 @@ def segments(points: np.ndarray) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def tube_segments(r: np.ndarray, radius: np.ndarray, rings: int = TUBE_RINGS, sides: int = RING_SIDES) -> np.ndarray:
-    """Rings of ``radius`` [m] normal to the path ``r`` (M, 3), plus four lines joining them: (S, 2, 3)."""
+def tube_segments(
+    r: np.ndarray,
+    radius: np.ndarray,
+    rings: int = TUBE_RINGS,
+    sides: int = RING_SIDES,
+    max_radius: float = math.inf,
+    return_capped: bool = False,
+):
+    """Rings of ``radius`` [m] normal to the path ``r`` (M, 3), plus four lines joining them: (S, 2, 3).
+
+    A ring wider than ``max_radius`` [m] is drawn at ``max_radius``; with ``return_capped`` the
+    result is ``(segments, capped (S,) bool)``, which marks the segments of such rings.
+    """
     m = len(r)
     idx = np.unique(np.linspace(0, m - 1, rings).round().astype(int))
+    radius = np.asarray(radius, float)
+    over = radius > max_radius
+    radius = np.minimum(radius, max_radius)
     tangent = np.gradient(r, axis=0)
     theta = np.linspace(0.0, 2 * np.pi, sides + 1)
     circles = []
@@ -107,11 +121,58 @@ def tube_segments(r: np.ndarray, radius: np.ndarray, rings: int = TUBE_RINGS, si
     ring_segs = np.stack([circles[:, :-1], circles[:, 1:]], axis=2).reshape(-1, 2, 3)
     quarter = [0, sides // 4, sides // 2, 3 * sides // 4]
     long_segs = np.stack([circles[:-1, quarter], circles[1:, quarter]], axis=2).reshape(-1, 2, 3)
-    return np.concatenate([ring_segs, long_segs]).astype(np.float32)
+    out = np.concatenate([ring_segs, long_segs]).astype(np.float32)
+    if not return_capped:
+        return out
+    ring_capped = np.repeat(over[idx], sides)
+    long_capped = np.repeat(over[idx][:-1] | over[idx][1:], len(quarter))
+    return out, np.concatenate([ring_capped, long_capped])
 
 
-PARETO_SIZE = 1.5
+PARETO_SIZE = 2.0
 """Edge of the Pareto inset cube, m (scene units)."""
+PARETO_GAP_M = 1.0
+"""Gap between the admissible box (+x side) and the Pareto inset, m."""
+TUBE_MAX_RADIUS_M = 0.3
+"""Rings of the sensitivity tube wider than this are drawn at this radius, in red (a first-order
+deviation of metres says "very sensitive" and would hide the scene)."""
+DEFAULT_TUBE_LEVEL = 0.01
+"""Default σ of the tube: ±1 %, the paper's smaller perturbation level."""
+CAMERA_DIRECTION = np.array([-0.55, -1.0, 0.62])
+"""Direction from the scene centre to the camera (world frame, z up): from the front left, above."""
+DEFAULT_FOV_RAD = math.radians(50.0)
+
+
+def pareto_origin(problem) -> np.ndarray:
+    """World position [m] of the Pareto inset's (0, 0, 0) corner: beside the admissible box on +x."""
+    t = problem.trajectory
+    return np.array([t.box_position_high[0] + PARETO_GAP_M, t.box_position_low[1], t.box_position_low[2]])
+
+
+def scene_bounds(problem, with_pareto: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(3,), (3,) lower and upper corner [m] of everything drawn: box, start, target, Pareto inset."""
+    t = problem.trajectory
+    lo = np.minimum(np.asarray(t.box_position_low[:3], float), np.asarray(t.start[:3], float))
+    hi = np.maximum(np.asarray(t.box_position_high[:3], float), np.asarray(t.start[:3], float))
+    if with_pareto:
+        o = pareto_origin(problem)
+        lo, hi = np.minimum(lo, o), np.maximum(hi, o + PARETO_SIZE * 1.15)
+    return lo, hi
+
+
+def fit_camera(lo: np.ndarray, hi: np.ndarray, fov_rad: float, aspect: float, margin: float = 1.08):
+    """Camera ``(position, look_at)`` [m] that keeps the box ``lo``..``hi`` in view.
+
+    The bounding sphere of the box must fit the narrower of the vertical field of view ``fov_rad``
+    and the horizontal one ``2 atan(tan(fov/2) · aspect)`` (aspect = width / height); the camera
+    looks at the box centre from :data:`CAMERA_DIRECTION`.
+    """
+    centre = (np.asarray(lo, float) + np.asarray(hi, float)) / 2
+    radius = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)) / 2) * margin
+    half = min(fov_rad / 2, math.atan(math.tan(fov_rad / 2) * max(aspect, 0.2)))
+    distance = radius / math.sin(max(half, 1e-3))
+    direction = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
+    return centre + direction * distance, centre
 
 
 class SceneView:
@@ -128,7 +189,9 @@ class SceneView:
         self.show_tube = True
         self.show_lambda = True
         self.show_flights = False  # optional overlay: a few perturbed closed-loop flights
-        self.tube_level = 0.05
+        self.tube_level = DEFAULT_TUBE_LEVEL
+        self.tube_capped = 0
+        """Samples of the selected trajectory whose tube radius exceeds TUBE_MAX_RADIUS_M."""
         self._lock = threading.RLock()
         self._anim: dict | None = None
         self.time_s = 0.0
@@ -143,6 +206,8 @@ class SceneView:
         self._pareto_key: tuple | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._bounds: tuple[np.ndarray, np.ndarray] | None = None
+        self._curve_bounds: tuple[np.ndarray, np.ndarray] | None = None
         server.scene.set_up_direction("+z")
         server.scene.configure_default_lights(cast_shadow=False)  # shadow maps triple a software frame's cost
         self.quad = server.scene.add_glb(
@@ -173,9 +238,16 @@ class SceneView:
         scene.add_line_segments(
             "/box",
             corners[np.array(edges)].astype(np.float32),
-            (170, 170, 180),
-            thickness=1.0,
+            (90, 110, 200),
+            thickness=2.0,
             thickness_units="screen",
+        )
+        scene.add_label(
+            "/box/label",
+            f"admissible box x∈[{lo[0]:g}, {hi[0]:g}], y∈[{lo[1]:g}, {hi[1]:g}], z∈[{lo[2]:g}, {hi[2]:g}] m",
+            position=(float(lo[0]), float(lo[1]), float(hi[2]) + 0.05),
+            anchor="bottom-left",
+            font_screen_scale=0.8,
         )
         scene.add_icosphere(
             "/markers/start",
@@ -202,36 +274,87 @@ class SceneView:
             wxyz=(math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)),
         )
         scene.add_label("/markers/target/label", "target", position=(0.0, 0.0, 0.08), anchor="bottom-center")
-        mid = (start[:3] + target[:3]) / 2
-        span = max(float(np.linalg.norm(target[:3] - start[:3])), 1.0)
-        self.server.initial_camera.look_at = tuple(mid)
-        self.server.initial_camera.position = tuple(mid + np.array([-0.9, -1.6, 1.1]) * span * 1.3)
+        self._bounds = scene_bounds(problem)
+        self._curve_bounds = None
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        self.server.initial_camera.fov = DEFAULT_FOV_RAD
+        self._set_initial_camera()
+        self.fit_all()
+
+    def view_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Lower and upper corner [m] of what the camera should show: box, markers, inset, curves."""
+        if self._bounds is None:
+            return None
+        lo, hi = self._bounds
+        if self._curve_bounds is not None:
+            lo, hi = np.minimum(lo, self._curve_bounds[0]), np.maximum(hi, self._curve_bounds[1])
+        return lo, hi
+
+    def _set_initial_camera(self) -> None:
+        """The pose of a new tab and of viser's Reset View: the whole scene at a 4:3 aspect."""
+        position, look_at = fit_camera(*self.view_bounds(), DEFAULT_FOV_RAD, aspect=0.75)
+        self.server.initial_camera.position = tuple(position)
+        self.server.initial_camera.look_at = tuple(look_at)
+
+    def on_client_connect(self, client) -> None:
+        """A new tab (its camera's aspect is known by now): frame the whole scene for it."""
+        self.fit_all([client])
+
+    def fit_all(self, clients=None) -> None:
+        """Point each client's camera (default: every connected one) at the whole scene, for its own
+        aspect ratio and field of view."""
+        bounds = self.view_bounds()
+        if bounds is None:
+            return
+        for client in clients if clients is not None else list(self.server.get_clients().values()):
+            try:
+                cam = client.camera
+                aspect = float(cam.aspect) if cam.aspect and np.isfinite(cam.aspect) else 0.75
+                position, look_at = fit_camera(*bounds, float(cam.fov or DEFAULT_FOV_RAD), aspect)
+                with client.atomic():
+                    cam.up_direction = (0.0, 0.0, 1.0)
+                    cam.position = tuple(position)
+                    cam.look_at = tuple(look_at)
+            except Exception:  # noqa: BLE001 - a client that just left
+                continue
 
     # ------------------------------------------------------------------ Pareto inset
     def draw_pareto(
-        self, problem, points: dict[str, np.ndarray], utopia, nadir, selected: str | None, on_select
+        self,
+        problem,
+        points: dict[str, np.ndarray],
+        utopia,
+        nadir,
+        selected: str | None,
+        on_select,
+        infeasible: frozenset[str] | set[str] = frozenset(),
     ) -> None:
         """A clickable 3-D Pareto scatter beside the admissible box: a sphere per computed point.
 
         Axes are the objectives normalised by utopia (0) and nadir (1): (F - F^O) / (F^N - F^O) for
-        F_Pi (x), F_Theta (y), F_E2LOG (z), drawn in a PARETO_SIZE cube; a point dominated by another
-        one is a wireframe sphere. Clicking a sphere calls
-        ``on_select(name)`` (the plotly scatter of the plots window cannot report clicks in viser).
+        F_Pi (x), F_Theta (y), F_E2LOG (z), drawn in a PARETO_SIZE cube at :func:`pareto_origin`;
+        a point dominated by another one is a wireframe sphere, an infeasible one (``infeasible``)
+        grey, the selected one larger and labelled. Clicking a sphere calls ``on_select(name)``
+        (viser's plotly element reports no clicks). Lines are in screen pixels.
         """
         if utopia is None or nadir is None or not points:
             for h in self.pareto.values():
                 h.remove()
             self.pareto.clear()
+            self.pareto_callbacks.clear()
+            self._pareto_key = None
             return
-        t = problem.trajectory
-        origin = np.array([t.box_position_high[0] + 1.0, t.box_position_low[1], 0.0])
-        span = np.maximum(np.abs(np.asarray(nadir) - np.asarray(utopia)), 1e-12)
+        origin = pareto_origin(problem)
+        span = np.where(
+            np.abs(np.asarray(nadir) - np.asarray(utopia)) > 1e-12, np.asarray(nadir) - np.asarray(utopia), 1.0
+        )
         key = (
             tuple(origin),
             tuple(np.round(utopia, 9)),
             tuple(np.round(nadir, 9)),
             selected,
             tuple(sorted((n, tuple(np.round(F, 9))) for n, F in points.items())),
+            tuple(sorted(infeasible)),
         )
         if key == self._pareto_key:
             return
@@ -240,43 +363,80 @@ class SceneView:
             h.remove()
         self.pareto.clear()
         self.pareto_callbacks.clear()
-        frame = self.server.scene.add_line_segments(
-            "/pareto/frame",
-            segments(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0], [0, 0, 1]])) * PARETO_SIZE
-            + origin,
-            (120, 120, 120),
-            thickness=1.5,
-        )
-        self.pareto["_frame"] = frame
-        for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
-            pos = origin + PARETO_SIZE * 1.08 * np.eye(3)[i]
-            self.pareto[f"_label{i}"] = self.server.scene.add_label(f"/pareto/axis{i}", text, position=tuple(pos))
-        self.pareto["_title"] = self.server.scene.add_label(
-            "/pareto/title", "Pareto (utopia 0, nadir 1): click a point", position=tuple(origin + [0, 0, -0.25])
-        )
-        dominated = dict(zip(points, tch.dominators(list(points.values())), strict=True))
-        for name, F in points.items():
-            u = np.clip((np.asarray(F) - np.asarray(utopia)) / span, -0.1, 1.5)
-            radius = 0.09 if name == selected else 0.06
-            h = self.server.scene.add_icosphere(
-                f"/pareto/{name}",
-                radius=radius,
-                color=hex_rgb(kind_color(name)),
-                subdivisions=2,
-                wireframe=bool(dominated[name]),  # dominated by another point: hollow, as in the scatter
-                position=tuple(origin + PARETO_SIZE * u),
+        scene = self.server.scene
+        e = np.eye(3) * PARETO_SIZE
+        axes = np.stack([np.zeros((3, 3)), e], axis=1) + origin  # the three axes from utopia
+        far = [  # the other edges of the unit cube, fainter
+            (e[0], e[0] + e[1]),
+            (e[1], e[0] + e[1]),
+            (e[0], e[0] + e[2]),
+            (e[1], e[1] + e[2]),
+            (e[2], e[0] + e[2]),
+            (e[2], e[1] + e[2]),
+            (e[0] + e[1], e[0] + e[1] + e[2]),
+            (e[0] + e[2], e[0] + e[1] + e[2]),
+            (e[1] + e[2], e[0] + e[1] + e[2]),
+        ]
+        with self.server.atomic():
+            self.pareto["_axes"] = scene.add_line_segments(
+                "/pareto/axes", axes.astype(np.float32), (60, 60, 60), thickness=2.5, thickness_units="screen"
             )
+            self.pareto["_cube"] = scene.add_line_segments(
+                "/pareto/cube",
+                (np.array(far) + origin).astype(np.float32),
+                (200, 200, 205),
+                thickness=1.0,
+                thickness_units="screen",
+            )
+            for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
+                pos = origin + 1.12 * e[i]
+                self.pareto[f"_label{i}"] = scene.add_label(
+                    f"/pareto/axis{i}", f"{text} (nadir 1)", position=tuple(pos), font_screen_scale=0.8
+                )
+            self.pareto["_title"] = scene.add_label(
+                "/pareto/title",
+                "Pareto inset: utopia at this corner (0), click a sphere to select",
+                position=tuple(origin - np.array([0.0, 0.0, 0.12])),
+                anchor="top-left",
+                font_screen_scale=0.8,
+            )
+            dominated = dict(zip(points, tch.dominators(list(points.values())), strict=True))
+            for name, F in points.items():
+                u = np.clip((np.asarray(F) - np.asarray(utopia)) / span, -0.1, 1.5)
+                is_sel = name == selected
+                colour = (170, 170, 170) if name in infeasible else hex_rgb(kind_color(name))
+                h = scene.add_icosphere(
+                    f"/pareto/{name}",
+                    radius=PARETO_SIZE * (0.075 if is_sel else 0.05),
+                    color=colour,
+                    subdivisions=2,
+                    wireframe=bool(dominated[name]),  # dominated by another point: hollow, as in the scatter
+                    position=tuple(origin + PARETO_SIZE * u),
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
 
-            def select(_event=None, name=name):
-                on_select(name)
+                def select(_event=None, name=name):
+                    on_select(name)
 
-            h.on_click(select)
-            self.pareto[name] = h
-            self.pareto_callbacks[name] = select
+                h.on_click(select)
+                self.pareto[name] = h
+                self.pareto_callbacks[name] = select
+            if selected in points:
+                u = np.clip((np.asarray(points[selected]) - np.asarray(utopia)) / span, -0.1, 1.5)
+                self.pareto["_selected"] = scene.add_label(
+                    "/pareto/selected-label",
+                    kind_label(selected),
+                    position=tuple(origin + PARETO_SIZE * u + np.array([0.0, 0.0, PARETO_SIZE * 0.09])),
+                    anchor="bottom-center",
+                    font_screen_scale=0.85,
+                )
 
     # ------------------------------------------------------------------ curves
     def draw_curves(self, trajectories: dict[str, dict], shown: set[str], selected: str | None) -> None:
-        """One curve per trajectory; visible if shown or selected. Unknown curves are removed."""
+        """One curve per trajectory; visible if shown or selected. Unknown curves are removed.
+
+        The camera's framing (:meth:`view_bounds`) grows to include every curve drawn."""
         for name in list(self.curves):
             if name not in trajectories:
                 self.curves.pop(name).remove()
@@ -299,6 +459,16 @@ class SceneView:
                 self._drawn[name] = key
             elif self.curves[name].visible != visible:
                 self.curves[name].visible = visible
+        if trajectories:
+            rs = np.concatenate([np.asarray(t["r"], float) for t in trajectories.values()])
+            bounds = rs.min(axis=0), rs.max(axis=0)
+            old = self._curve_bounds
+            if old is None or np.any(bounds[0] < old[0] - 1e-9) or np.any(bounds[1] > old[1] + 1e-9):
+                self._curve_bounds = (
+                    bounds if old is None else (np.minimum(old[0], bounds[0]), np.maximum(old[1], bounds[1]))
+                )
+                if self._bounds is not None:
+                    self._set_initial_camera()
 
     def draw_selected(self, name: str | None, traj: dict | None) -> None:
         """Overlays of the selected trajectory and the quadrotor flying it."""
@@ -332,11 +502,14 @@ class SceneView:
             visible=self.show_lambda,
         )
         radius = np.asarray(traj["pi_norm"], float) * self.tube_level
-        tube_rgb = _lighten(hex_rgb(kind_color(name)), 0.45)
+        tube_rgb = np.array(_lighten(hex_rgb(kind_color(name)), 0.45), np.uint8)
+        segs, capped = tube_segments(r, radius, max_radius=TUBE_MAX_RADIUS_M, return_capped=True)
+        self.tube_capped = int(np.sum(radius > TUBE_MAX_RADIUS_M))
+        colours = np.where(capped[:, None, None], np.array([215, 40, 40], np.uint8), tube_rgb)
         scene.add_line_segments(
             "/selected/tube",
-            tube_segments(r, radius),
-            tube_rgb,
+            segs,
+            np.broadcast_to(colours, segs.shape).astype(np.uint8),
             thickness=1.0,
             thickness_units="screen",
             visible=self.show_tube,

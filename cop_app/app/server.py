@@ -5,7 +5,8 @@ Layout (all elements on ``server.gui``/``server.scene``, shared by every browser
 * control panel (left): *Status* (status line, progress, the selected trajectory) and four tabs,
   **Plan** (preset, target, Plan/Cancel, stage progress, payoff table), **Pareto** (weights on
   the simplex, ρ, Compute point, the computed points), **View** (animation, overlays, which
-  trajectories are drawn and compared), **Export** (sampled or polynomial CSV);
+  trajectories are drawn and compared), **Export** (sampled or polynomial CSV), **About** (how to
+  read it, the paper);
 * plots window (right): Pareto scatter, tracking and estimation box plots, convergence;
 * the 3-D scene: every trajectory, the quadrotor flying the selected one, its sensitivity tube,
   λ_min colouring and perturbed flights.
@@ -156,8 +157,10 @@ def build_app(
         show_share_button=False, control_width="large", brand_color=(31, 119, 180), titlebar_content=None
     )
     server.gui.main_panel.dock_left()
-    server.gui.main_panel.set_width(430)
+    server.gui.main_panel.set_width(panels.CONTROLS_WIDTH_PX)
+    panels.install_page_scripts(server)
     scene = SceneView(server)
+    server.on_client_connect(scene.on_client_connect)
     state = studio.state
     # The scene is drawn first in every redraw: a control updated in the same redraw then proves
     # (websocket messages keep their order) that the scene update reached the browser before it.
@@ -178,6 +181,8 @@ def build_app(
         panel_list.append(panels.populate_trajectories_panel(server, state, studio))
     with tabs.add_tab("Export"):
         panel_list.append(panels.populate_export_panel(server, state, studio))
+    with tabs.add_tab("About"):
+        panel_list.append(panels.populate_about_panel(server, state, studio))
     # Two drawing threads: rebuilding plotly figures (~0.1-1 s) never delays the controls or the scene.
     fast = Drawer("controls", panel_list, server, studio, notify_errors=True)
     studio.subscribe(fast.invalidate)  # changes from now on are drawn (the thread starts below)

@@ -76,6 +76,8 @@ class JobStatus:
     state: str = "idle"
     """idle, queued, running, done, cancelled, failed."""
     message: str = ""
+    started_at: float = 0.0
+    """``time.monotonic()`` when the job kind last started (the status shows the elapsed time)."""
 
 
 @dataclass
@@ -121,6 +123,9 @@ class AppState:
     error: str = ""
     """Last error (one line), shown until the next successful action."""
     target_error: str = ""
+    """The error of the target fields as typed ("" when they are valid)."""
+    compiling: bool = False
+    """The running plan is building the preset's compiled C code first (a minute, once per preset)."""
     version: int = 0
     """Bumped on every change (tests and the measurement script wait on it)."""
 
