@@ -2,6 +2,8 @@
 
 One server (demo preset, a fresh store, planned once for the module) and one browser serve every
 test; each test opens its own page. A failing test leaves a screenshot in ``test-artifacts/``.
+Timeouts are generous and the quadrotor is paused where a test clicks: the suite passes with both
+cores busy (software WebGL then draws a frame or two a second).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from cop_app.app.measure import CHROMIUM_ARGS
 
@@ -69,12 +72,47 @@ def browser_context():
         context.close()
 
 
-def open_page(context, app):
+def open_page(context, app, viewport=None):
     page = context.new_page()
-    page.set_default_timeout(30_000)
+    if viewport:
+        page.set_viewport_size(viewport)
+    page.set_default_timeout(60_000)
     page.goto(app.url)
-    page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
+    page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=90_000)
     return page
+
+
+def new_client(app, before: set, timeout: float = 30.0):
+    """The viser client of a page opened after ``before`` (the set of client ids) was taken."""
+    wait_for(lambda: set(app.server.get_clients()) - before, timeout, "the page's websocket client")
+    cid = max(set(app.server.get_clients()) - before)
+    return app.server.get_clients()[cid]
+
+
+def quat_matrix(wxyz) -> np.ndarray:
+    w, x, y, z = np.asarray(wxyz, float) / np.linalg.norm(wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def project(camera, point, width: float, height: float) -> tuple[float, float]:
+    """Pixel (u, v) in the canvas of a world point, by the pinhole model of the client's camera
+    (viser reports it in OpenCV convention: camera z forward, y down; fov vertical)."""
+    pc = quat_matrix(camera.wxyz).T @ (np.asarray(point, float) - np.asarray(camera.position, float))
+    assert pc[2] > 0, "the point is behind the camera"
+    focal = (height / 2) / np.tan(camera.fov / 2)
+    return width / 2 + focal * pc[0] / pc[2], height / 2 + focal * pc[1] / pc[2]
+
+
+def pause(page, app) -> None:
+    """Pause the flying quadrotor (software WebGL renders a few frames a second while it plays)."""
+    app.scene.playing = False
+    app.panels["animation"].handles["play"].label = "Play"
 
 
 @pytest.fixture
@@ -125,10 +163,11 @@ def latest_point(app) -> str:
 
 # ---------------------------------------------------------------------------------------- tests
 def test_page_loads_and_draws_the_scene(page, app):
+    pause(page, app)
     assert page.locator("canvas").count() >= 1
     assert "Connecting..." not in body_text(page)
     tab(page, "Pareto")
-    page.get_by_text("Θ-optimal").first.wait_for()  # the computed-points table
+    page.locator(".cop-points td", has_text="Θ-optimal").first.wait_for()  # the computed-points table
     assert set(app.scene.curves) >= {"init", "pi", "theta", "e2log", "sis", "cop"}
     assert app.scene.selected == "cop" and app.scene.quad.visible  # flying the selection, drawn by λ_min colour
     assert app.scene.curves["sis"].visible and not app.scene.curves["pi"].visible  # default comparison set
@@ -192,28 +231,28 @@ def test_csv_download_is_a_valid_trajectory(page, app):
 
 
 def test_a_second_tab_sees_the_same_points(page, app, browser_context):
+    pause(page, app)
     tab(page, "Pareto")
     labels = [n.replace("point-", "Point ") for n in app.studio.state.points]
     assert labels
+    t0 = time.monotonic()
     other = open_page(browser_context, app)
     try:
         tab(other, "Pareto")
         for label in labels:
-            other.get_by_role("cell", name=label).first.wait_for()
+            other.get_by_role("cell", name=label).first.wait_for(timeout=60_000)
+        seconds = time.monotonic() - t0
         assert (
             other.get_by_role("combobox", name="Trajectory").input_value()
             == page.get_by_role("combobox", name="Trajectory").input_value()
         )
+        assert seconds < 30, f"the second tab listed the points after {seconds:.1f} s"
     finally:
         other.close()
 
 
-def test_a_burst_of_slider_moves_starts_one_computation(page, app):
-    # Pause the flying quadrotor first: software WebGL renders only a few frames a second while it
-    # plays, which slows every browser event down.
-    tab(page, "View")
-    page.get_by_role("button", name="Pause", exact=True).click()
-    wait_for(lambda: not app.scene.playing, 10, "the animation to pause")
+def test_a_15_step_drag_with_auto_compute_starts_one_computation(page, app):
+    pause(page, app)
     app.studio.set_auto_compute(True)
     updates = []
     original = app.studio.set_weight
@@ -225,7 +264,7 @@ def test_a_burst_of_slider_moves_starts_one_computation(page, app):
     app.studio.set_weight = counting
     try:
         tab(page, "Pareto")
-        assert app.studio.jobs.wait_idle(60)
+        assert app.studio.jobs.wait_idle(120)
         starts = app.studio.jobs.starts["point"]
         slider_id = page.locator("label", has_text="w_E2LOG").first.get_attribute("for")
         thumb = page.locator(f"[id='{slider_id}'] [role=slider]").bounding_box()
@@ -233,16 +272,182 @@ def test_a_burst_of_slider_moves_starts_one_computation(page, app):
         y = thumb["y"] + thumb["height"] / 2
         page.mouse.move(thumb["x"] + thumb["width"] / 2, y)
         page.mouse.down()
-        page.mouse.move(track["x"] + 0.9 * track["width"], y, steps=40)  # a 40-step drag
+        page.mouse.move(track["x"] + 0.9 * track["width"], y, steps=15)  # a 15-step drag
         page.mouse.up()
-        wait_for(lambda: app.studio.state.weights[2] > 0.8, 10, "the drag to reach the server")
-        time.sleep(1.5)  # past the debounce
-        assert app.studio.jobs.wait_idle(60)
+        wait_for(lambda: app.studio.state.weights[2] > 0.8, 30, "the drag to reach the server")
+        time.sleep(2.5)  # past the debounce
+        assert app.studio.jobs.wait_idle(120)
         assert len(updates) >= 5  # the server saw a burst ...
         assert app.studio.jobs.starts["point"] - starts == 1  # ... and computed one point
     finally:
         app.studio.set_weight = original
         app.studio.set_auto_compute(False)
+
+
+def _sphere_pixels(app, client, canvas) -> dict[str, tuple[float, float]]:
+    names = [n for n in app.scene.pareto if not n.startswith("_")]
+    return {n: project(client.camera, app.scene.pareto[n].position, canvas["width"], canvas["height"]) for n in names}
+
+
+def _patch_distance(page, canvas, uv, colour, path) -> float:
+    """Smallest RGB distance to ``colour`` among the pixels within 8 px of canvas pixel ``uv``."""
+    page.screenshot(
+        path=str(path), clip={"x": canvas["x"] + uv[0] - 8, "y": canvas["y"] + uv[1] - 8, "width": 16, "height": 16}
+    )
+    patch = np.asarray(Image.open(path).convert("RGB"), float).reshape(-1, 3)
+    return float(np.linalg.norm(patch - np.asarray(colour, float), axis=1).min())
+
+
+def test_the_inset_draws_coloured_points_and_a_click_selects_one(page, app, browser_context):
+    """At 1280×800 and 1920×1080: every sphere of the 3-D Pareto inset is inside the view, is drawn in
+    its colour where the client's own camera projects it, and a click there selects its point."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    for viewport in ({"width": 1280, "height": 800}, {"width": 1920, "height": 1080}):
+        before = set(app.server.get_clients())
+        inset_page = open_page(browser_context, app, viewport)
+        try:
+            pause(inset_page, app)
+            client = new_client(app, before)
+            canvas = inset_page.locator("canvas").last.bounding_box()
+            names = [n for n in app.scene.pareto if not n.startswith("_")]
+            assert len(names) >= 5
+            selected = app.studio.state.selected
+            shot = ARTIFACTS / f"inset-patch-{viewport['width']}.png"
+            found: dict = {}
+
+            def drawn(
+                names=names, selected=selected, canvas=canvas, client=client, shot=shot, found=found, pg=inset_page
+            ):
+                # the scene fades in and the camera settles: project with the camera the client reports now
+                pixels = _sphere_pixels(app, client, canvas)
+                if not all(
+                    10 < u < canvas["width"] - 10 and 10 < v < canvas["height"] - 10 for u, v in pixels.values()
+                ):
+                    found["why"] = f"spheres outside the view {canvas}: {pixels}"
+                    return False
+                clearance = {
+                    n: min(np.hypot(*np.subtract(pixels[n], pixels[m])) for m in names if m != n)
+                    for n in names
+                    if n != selected
+                }
+                name = max(clearance, key=clearance.get)
+                colour = [int(c) for c in app.scene.pareto[name].color]
+                distance = _patch_distance(pg, canvas, pixels[name], colour, shot)
+                found.update(name=name, uv=pixels[name], why=f"{name}: closest pixel {distance:.0f} from {colour}")
+                return distance < 90
+
+            try:
+                wait_for(drawn, 45, "the inset's spheres drawn in their colours")
+            except AssertionError as exc:
+                inset_page.screenshot(path=str(ARTIFACTS / f"inset-{viewport['width']}.png"))
+                raise AssertionError(f"{viewport}: {found.get('why')}") from exc
+            u, v = found["uv"]
+            inset_page.mouse.click(canvas["x"] + u, canvas["y"] + v)
+            name = found["name"]
+            wait_for(lambda name=name: app.studio.state.selected == name, 30, f"a click to select {name}")
+        finally:
+            inset_page.close()
+
+
+PARETO_TRACES_JS = (
+    "() => { const d = [...document.querySelectorAll('.js-plotly-plot')].find(e => e.layout && "
+    "e.layout.meta === 'cop-pareto'); return d ? d.data.filter(t => t.type === 'scatter').length : -1; }"
+)
+
+
+def test_a_preset_switch_clears_the_scatter(page, app):
+    pause(page, app)
+    tab(page, "Plan")
+    assert app.studio.state.plan is not None
+    other = next(p for p in ("aggressive", "paper") if p != app.studio.state.preset_name)
+    page.wait_for_function(f"() => ({PARETO_TRACES_JS})() > 3", timeout=60_000)
+    try:
+        choose(page, "Preset", other)
+        wait_for(lambda: app.studio.state.preset_name == other, 30, "the preset switch")
+        page.wait_for_function(f"() => ({PARETO_TRACES_JS})() === 0", timeout=60_000)
+        page.get_by_text("No points for this problem yet").first.wait_for()
+        assert not [n for n in app.scene.pareto if not n.startswith("_")]  # the 3-D inset is cleared too
+    finally:
+        choose(page, "Preset", "demo")
+        wait_for(lambda: app.studio.state.preset_name == "demo" and app.studio.state.plan is not None, 60, "demo back")
+    page.wait_for_function(f"() => ({PARETO_TRACES_JS})() > 3", timeout=60_000)
+
+
+def test_a_bad_target_field_shows_an_error_and_apply_does_nothing(page, app):
+    pause(page, app)
+    tab(page, "Plan")
+    key = app.studio.state.problem_key
+    calls = []
+    original = app.studio.set_target
+    app.studio.set_target = lambda target: calls.append(target) or original(target)
+    box = page.get_by_label("Target x [m]")
+    try:
+        for text, error in (("abc", "'abc' is not a number"), ("-", "'-' is not a number"), ("", "empty")):
+            box.fill(text)
+            page.get_by_text(re.compile("Invalid target: target x: " + re.escape(error))).first.wait_for()
+            apply = page.get_by_role("button", name="Apply target", exact=True)
+            wait_for(apply.is_disabled, 30, "Apply to be disabled")
+            apply.click(force=True)  # a click on the disabled button
+            time.sleep(0.5)
+            assert app.studio.state.problem_key == key and not calls
+        box.fill("1.5")
+        wait_for(lambda: app.studio.state.target_error == "", 30, "the error to clear")
+        wait_for(lambda: not page.get_by_role("button", name="Apply target", exact=True).is_disabled(), 30, "Apply")
+    finally:
+        app.studio.set_target = original
+        box.fill("1.5")
+    assert app.studio.state.problem_key == key
+
+
+def test_space_plays_and_pauses(page, app):
+    app.scene.playing = True
+    app.panels["animation"].handles["play"].label = "Pause"
+    page.locator("canvas").last.click(position={"x": 5, "y": 300})  # focus the page, not an input
+    page.keyboard.press("Space")
+    wait_for(lambda: not app.scene.playing, 30, "space to pause")
+    page.keyboard.press("Space")
+    wait_for(lambda: app.scene.playing, 30, "space to play")
+    pause(page, app)
+    assert page.evaluate("() => document.title") == "COP Studio"
+
+
+def test_figure_svg_png_and_points_csv_downloads(page, app):
+    import csv
+    import io
+
+    pause(page, app)
+    tab(page, "Pareto front")
+    with page.expect_download(timeout=60_000) as info:
+        page.get_by_role("button", name="Save SVG", exact=True).first.click()
+    assert info.value.suggested_filename == "cop-pareto.svg"
+    svg = Path(info.value.path()).read_text()
+    assert svg.lstrip().startswith("<svg") and "F_Π" in svg
+    with page.expect_download(timeout=60_000) as info:
+        page.get_by_role("button", name="Save PNG", exact=True).first.click()
+    assert Path(info.value.path()).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    tab(page, "Pareto")
+    with page.expect_download(timeout=60_000) as info:
+        page.get_by_role("button", name="Download points CSV", exact=True).click()
+    rows = list(csv.DictReader(io.StringIO(Path(info.value.path()).read_text())))
+    assert [r["name"] for r in rows] == app.studio.state.names()
+
+
+def test_deleting_the_selected_point_removes_its_row(page, app):
+    pause(page, app)
+    assert app.studio.request_point((0.45, 0.1, 0.45), 1e-3)
+    assert app.studio.jobs.wait_idle(120)
+    name = latest_point(app)
+    label = name.replace("point-", "Point ")
+    tab(page, "Pareto")
+    page.get_by_role("cell", name=label).first.wait_for()
+    choose(page, "Trajectory", label)
+    wait_for(lambda: app.studio.state.selected == name, 30, "the point selected")
+    page.get_by_role("button", name="Delete selected point", exact=True).click()
+    wait_for(lambda: name not in app.studio.state.points, 30, "the deletion")
+    page.get_by_role("cell", name=label).first.wait_for(state="detached")
+    with app.studio.state.lock:
+        key = app.studio.state.problem_key
+    assert all(p["id"] != int(name.split("-")[1]) for p in app.studio.store.list_points(key))
 
 
 def test_a_killed_worker_shows_an_error_and_the_next_request_succeeds(page, app):

@@ -17,6 +17,7 @@ is also viser's convention.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -28,6 +29,7 @@ from cop_app import tchebycheff as tch
 from cop_app.config import data_dir
 from cop_app.plots import kind_color, kind_label
 
+log = logging.getLogger(__name__)
 GLB_PATH = data_dir("static") / "quadrotor.glb"
 ANIMATION_HZ = 25.0
 MAX_SEGMENTS = 150
@@ -141,6 +143,10 @@ DEFAULT_TUBE_LEVEL = 0.01
 CAMERA_DIRECTION = np.array([-0.55, -1.0, 0.62])
 """Direction from the scene centre to the camera (world frame, z up): from the front left, above."""
 DEFAULT_FOV_RAD = math.radians(50.0)
+INITIAL_ASPECT = 0.54
+"""Width / height of the 3-D view that a new tab's camera is fitted for: 1280×800 with both panels
+docked (the narrowest layout; a wider window shows the same scene with room to spare). *Fit all in
+view* fits the clicking tab's own size."""
 
 
 def pareto_origin(problem) -> np.ndarray:
@@ -206,6 +212,8 @@ class SceneView:
         self._pareto_key: tuple | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.docked_width_px = 0
+        """Width of the panels docked beside the 3-D view, px (the camera fit leaves them out)."""
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None
         self._curve_bounds: tuple[np.ndarray, np.ndarray] | None = None
         server.scene.set_up_direction("+z")
@@ -292,13 +300,19 @@ class SceneView:
 
     def _set_initial_camera(self) -> None:
         """The pose of a new tab and of viser's Reset View: the whole scene at a 4:3 aspect."""
-        position, look_at = fit_camera(*self.view_bounds(), DEFAULT_FOV_RAD, aspect=0.75)
+        position, look_at = fit_camera(*self.view_bounds(), DEFAULT_FOV_RAD, aspect=INITIAL_ASPECT)
         self.server.initial_camera.position = tuple(position)
         self.server.initial_camera.look_at = tuple(look_at)
 
-    def on_client_connect(self, client) -> None:
-        """A new tab (its camera's aspect is known by now): frame the whole scene for it."""
-        self.fit_all([client])
+    def canvas_aspect(self, window_width_px: int, window_height_px: int) -> float:
+        """Width / height of the 3-D view in a window of that size: viser reports the window's size,
+        the docked panels (:attr:`docked_width_px`) take their share of the width."""
+        if window_width_px <= 0 or window_height_px <= 0:
+            return 0.75
+        width = (
+            window_width_px - self.docked_width_px if window_width_px > 2 * self.docked_width_px else window_width_px
+        )
+        return max(width, 200) / window_height_px
 
     def fit_all(self, clients=None) -> None:
         """Point each client's camera (default: every connected one) at the whole scene, for its own
@@ -309,13 +323,14 @@ class SceneView:
         for client in clients if clients is not None else list(self.server.get_clients().values()):
             try:
                 cam = client.camera
-                aspect = float(cam.aspect) if cam.aspect and np.isfinite(cam.aspect) else 0.75
+                aspect = self.canvas_aspect(int(cam.image_width or 0), int(cam.image_height or 0))
                 position, look_at = fit_camera(*bounds, float(cam.fov or DEFAULT_FOV_RAD), aspect)
                 with client.atomic():
                     cam.up_direction = (0.0, 0.0, 1.0)
                     cam.position = tuple(position)
                     cam.look_at = tuple(look_at)
             except Exception:  # noqa: BLE001 - a client that just left
+                log.debug("fitting the camera of client %s failed", getattr(client, "client_id", "?"), exc_info=True)
                 continue
 
     # ------------------------------------------------------------------ Pareto inset

@@ -160,7 +160,7 @@ def build_app(
     server.gui.main_panel.set_width(panels.CONTROLS_WIDTH_PX)
     panels.install_page_scripts(server)
     scene = SceneView(server)
-    server.on_client_connect(scene.on_client_connect)
+    scene.docked_width_px = panels.CONTROLS_WIDTH_PX + panels.PLOTS_WIDTH_PX + 12
     state = studio.state
     # The scene is drawn first in every redraw: a control updated in the same redraw then proves
     # (websocket messages keep their order) that the scene update reached the browser before it.
