@@ -20,6 +20,7 @@ import pytest
 from PIL import Image
 
 from cop_app.app.measure import CHROMIUM_ARGS
+from cop_app.app.scene import fit_camera
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
@@ -82,11 +83,15 @@ def open_page(context, app, viewport=None):
     return page
 
 
-def new_client(app, before: set, timeout: float = 30.0):
-    """The viser client of a page opened after ``before`` (the set of client ids) was taken."""
-    wait_for(lambda: set(app.server.get_clients()) - before, timeout, "the page's websocket client")
-    cid = max(set(app.server.get_clients()) - before)
-    return app.server.get_clients()[cid]
+def new_client(app, before: set, width: int, timeout: float = 30.0):
+    """The viser client of a page ``width`` px wide opened after ``before`` (client ids) was taken."""
+
+    def found():
+        new = [c for i, c in app.server.get_clients().items() if i not in before]
+        return next((c for c in new if int(c.camera.image_width) == width), None)
+
+    wait_for(lambda: found() is not None, timeout, "the page's websocket client")
+    return found()
 
 
 def quat_matrix(wxyz) -> np.ndarray:
@@ -131,7 +136,20 @@ def page(request, browser_context, app):
 
 
 def tab(page, name: str) -> None:
-    page.get_by_role("tab", name=name, exact=True).first.click()
+    """Open a tab. A JavaScript click: on busy cores a rendering page made Playwright's actionability
+    checks wait for 30 s and more (a timed-out second-tab test), the click itself is instant."""
+    control = page.locator("button[role=tab]").filter(has_text=re.compile(f"^{re.escape(name)}$"))
+    if control.count():  # a tab of the control panel (Mantine)
+        control.first.evaluate("(e) => e.click()")
+    else:  # a tab of the plots window (viser's dock)
+        page.locator(f"[role=tab][title='{name}']").first.click(timeout=90_000)
+
+
+def js_click(page, button: str) -> None:
+    """Click a button by its text, in JavaScript (see :func:`tab`)."""
+    element = page.get_by_role("button", name=button, exact=True).first
+    element.wait_for(state="attached", timeout=90_000)
+    element.evaluate("(e) => e.click()")
 
 
 def set_slider(page, label: str, value: float) -> None:
@@ -140,6 +158,11 @@ def set_slider(page, label: str, value: float) -> None:
     box = page.locator(f"[id='{slider_id}']").locator("xpath=..").locator("input.mantine-NumberInput-input")
     box.fill(f"{value:g}")
     box.press("Enter")
+
+
+def text_box(page, label: str):
+    """The input of a viser text field (its label's ``for`` names no element: take the nearest input)."""
+    return page.locator("label", has_text=label).first.locator("xpath=ancestor::*[.//input][1]//input").first
 
 
 def slider_value(page, label: str) -> float:
@@ -298,7 +321,7 @@ def _patch_distance(page, canvas, uv, colour, path) -> float:
     return float(np.linalg.norm(patch - np.asarray(colour, float), axis=1).min())
 
 
-def test_the_inset_draws_coloured_points_and_a_click_selects_one(page, app, browser_context):
+def test_the_inset_draws_coloured_points_and_a_click_selects_one(app, browser_context):
     """At 1280×800 and 1920×1080: every sphere of the 3-D Pareto inset is inside the view, is drawn in
     its colour where the client's own camera projects it, and a click there selects its point."""
     ARTIFACTS.mkdir(exist_ok=True)
@@ -307,7 +330,18 @@ def test_the_inset_draws_coloured_points_and_a_click_selects_one(page, app, brow
         inset_page = open_page(browser_context, app, viewport)
         try:
             pause(inset_page, app)
-            client = new_client(app, before)
+            client = new_client(app, before, viewport["width"])
+            tab(inset_page, "View")
+            js_click(inset_page, "Fit all in view")  # for this tab's own size
+            cam = client.camera
+            position, _ = fit_camera(
+                *app.scene.view_bounds(), cam.fov, app.scene.canvas_aspect(cam.image_width, cam.image_height)
+            )
+            # the tab reports its camera once it moved there (within the orbit controls' damping)
+            try:
+                wait_for(lambda c=cam, p=position: np.allclose(c.position, p, atol=0.1), 30, "the fitted camera")
+            except AssertionError as exc:
+                raise AssertionError(f"{viewport}: camera at {cam.position}, fitted {position}") from exc
             canvas = inset_page.locator("canvas").last.bounding_box()
             names = [n for n in app.scene.pareto if not n.startswith("_")]
             assert len(names) >= 5
@@ -342,9 +376,14 @@ def test_the_inset_draws_coloured_points_and_a_click_selects_one(page, app, brow
                 inset_page.screenshot(path=str(ARTIFACTS / f"inset-{viewport['width']}.png"))
                 raise AssertionError(f"{viewport}: {found.get('why')}") from exc
             u, v = found["uv"]
-            inset_page.mouse.click(canvas["x"] + u, canvas["y"] + v)
             name = found["name"]
-            wait_for(lambda name=name: app.studio.state.selected == name, 30, f"a click to select {name}")
+            inset_page.mouse.move(canvas["x"] + u, canvas["y"] + v)
+            inset_page.mouse.click(canvas["x"] + u, canvas["y"] + v)
+            try:
+                wait_for(lambda name=name: app.studio.state.selected == name, 30, f"a click to select {name}")
+            except AssertionError:
+                inset_page.screenshot(path=str(ARTIFACTS / f"inset-click-{viewport['width']}.png"))
+                raise
         finally:
             inset_page.close()
 
@@ -380,7 +419,7 @@ def test_a_bad_target_field_shows_an_error_and_apply_does_nothing(page, app):
     calls = []
     original = app.studio.set_target
     app.studio.set_target = lambda target: calls.append(target) or original(target)
-    box = page.get_by_label("Target x [m]")
+    box = text_box(page, "Target x [m]")
     try:
         for text, error in (("abc", "'abc' is not a number"), ("-", "'-' is not a number"), ("", "empty")):
             box.fill(text)
@@ -402,13 +441,13 @@ def test_a_bad_target_field_shows_an_error_and_apply_does_nothing(page, app):
 def test_space_plays_and_pauses(page, app):
     app.scene.playing = True
     app.panels["animation"].handles["play"].label = "Pause"
-    page.locator("canvas").last.click(position={"x": 5, "y": 300})  # focus the page, not an input
+    page.wait_for_function("() => document.title === 'COP Studio'")  # the page script is installed
+    page.evaluate("() => document.activeElement && document.activeElement.blur()")  # not typing in a field
     page.keyboard.press("Space")
     wait_for(lambda: not app.scene.playing, 30, "space to pause")
     page.keyboard.press("Space")
     wait_for(lambda: app.scene.playing, 30, "space to play")
     pause(page, app)
-    assert page.evaluate("() => document.title") == "COP Studio"
 
 
 def test_figure_svg_png_and_points_csv_downloads(page, app):

@@ -1,17 +1,21 @@
 """Measure the dashboard's latency targets with a real headless browser: ``python -m cop_app.app.measure``.
 
-Targets (COP Studio issue): server start to interactive page ≤ 5 s with a cached preset; a cached
-point drawn ≤ 0.5 s after its selection; a new point on the demo preset ≤ 3 s after the request,
-with the UI responsive meanwhile.
+Targets (COP Studio issues): page load to interactive ≤ 3 s, and server start to interactive page
+≤ 5 s, with a cached preset; a second tab or a reload lists the stored points ≤ 2 s after it opens;
+a cached point drawn ≤ 0.3 s after its selection; a new point on the demo preset ≤ 3 s after the
+request, with the UI responsive meanwhile.
 
 1. *Warm-up* (untimed): the preset is planned and two points are computed into the store, so the
    compiled library and the results are cached.
 2. *Start*: ``serve()`` in a fresh interpreter (imports included) while the browser retries the
    URL; ready when "Connecting..." is gone and the stored points are listed.
-3. *Cached point*: select a stored point in the *Trajectory* dropdown; drawn when the status line
+3. *Second tab and reload*: a new tab of the running server, then a reload of it: from navigation
+   start until every stored point's row is in the points table (the Pareto tab is clicked as soon
+   as the controls are there, as a user would).
+4. *Cached point*: select a stored point in the *Trajectory* dropdown; drawn when the status line
    names it (the scene is redrawn before the status line, in one ordered websocket stream), and
    when its box plots are in the browser.
-4. *New point*: Compute point, until its row is in the points table; meanwhile the time slider is
+5. *New point*: Compute point, until its row is in the points table; meanwhile the time slider is
    scrubbed again and again, and the round trip (browser → server → the clock text) is timed.
 
 Uses Debian's ``/usr/bin/chromium`` through Playwright (never ``playwright install``).
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import socket
 import statistics
@@ -84,6 +89,22 @@ def warm_up(preset: str, store: str, workers: int) -> dict:
     finally:
         studio.close()
 
+
+TABLE_TIMELINE_JS = """
+(() => {
+  const labels = %s;
+  const poll = () => {
+    const tabs = [...document.querySelectorAll('[role=tab]')];
+    const pareto = tabs.find((t) => t.textContent.trim() === 'Pareto');
+    if (pareto && pareto.getAttribute('aria-selected') !== 'true') pareto.click();
+    const cells = new Set([...document.querySelectorAll('.cop-points td')].map((e) => e.textContent));
+    if (labels.every((l) => [...cells].some((c) => c.startsWith(l)))) window.__table = performance.now();
+    else requestAnimationFrame(poll);
+  };
+  requestAnimationFrame(poll);
+})();
+"""
+"""From navigation start: when every stored point (``labels``) has its row in the points table."""
 
 PAGE_TIMELINE_JS = """
 (() => {
@@ -159,7 +180,11 @@ WATCH_JS = """() => {
 and the first frame at which its condition holds (``performance.now()``, ms)."""
 
 TEXT_JS = "(text) => document.body.innerText.includes(text)"
-CELL_JS = "(text) => [...document.querySelectorAll('td')].some(e => e.textContent === text)"
+NEW_ROW_JS = (
+    "(known) => [...document.querySelectorAll('.cop-points td')].some(e => { "
+    "const m = /^Point (\\d+)/.exec(e.textContent); return m && !JSON.parse(known).includes(Number(m[1])); })"
+)
+"""A row of a point whose id is not in ``known`` (JSON list) is in the points table."""
 LEGEND_JS = (
     "(text) => [...document.querySelectorAll('.js-plotly-plot')].some(e => e.offsetParent && "
     "[...e.querySelectorAll('.legendtext')].some(t => t.textContent === text))"
@@ -186,6 +211,27 @@ class Watch:
         return self.page.evaluate("(key) => window.__seen[key] - window.__first[key]", self.key) / 1000.0
 
 
+def measure_second_tab(context, app, repeats: int) -> dict:
+    """Seconds from navigation start to every stored point in the points table: new tabs, reloads."""
+    with app.studio.state.lock:
+        labels = [n.replace("point-", "Point ") for n in app.studio.state.points]
+    script = TABLE_TIMELINE_JS % json.dumps(labels)
+    tabs, reloads = [], []
+    for _ in range(repeats):
+        page = context.new_page()
+        page.add_init_script(script)
+        try:
+            page.goto(app.url)
+            page.wait_for_function("() => window.__table !== undefined", timeout=60_000)
+            tabs.append(page.evaluate("() => window.__table") / 1000.0)
+            page.reload()
+            page.wait_for_function("() => window.__table !== undefined", timeout=60_000)
+            reloads.append(page.evaluate("() => window.__table") / 1000.0)
+        finally:
+            page.close()
+    return {"second_tab_s": tabs, "reload_s": reloads}
+
+
 def measure_in_process(context, preset: str, store: str, workers: int, repeats: int) -> dict:
     from cop_app.app.server import build_app
 
@@ -200,20 +246,25 @@ def measure_in_process(context, preset: str, store: str, workers: int, repeats: 
         page.evaluate(WATCH_JS)
         time.sleep(4.0)  # the deferred warm-up of the workers
         studio.jobs.wait_idle(120)
+        app.scene.playing = False  # the flying quadrotor costs software WebGL most of its frames
+        out.update(measure_second_tab(context, app, repeats))
         page.get_by_role("tab", name="Tracking", exact=True).click()
 
         # 3. select cached points, alternately: click (pointerdown) -> status line names it / box plot shows it
         drawn, plotted = [], []
-        names = [n for n in studio.state.names() if n.startswith("point-")][-2:] or ["sis", "cop"]
+        with studio.state.lock:
+            names = [n for n in studio.state.names() if n.startswith("point-")][-2:] or ["sis", "cop"]
         for i in range(2 * repeats):
             name = names[i % len(names)]
             label = name.replace("point-", "Point ") if name.startswith("point-") else name.upper()
-            if studio.state.selected == name:
+            with studio.state.lock:
+                current = studio.state.selected
+            if current == name:
                 continue
             page.get_by_role("combobox", name="Trajectory").click()
             option = page.get_by_role("option", name=label, exact=True)
             option.wait_for()
-            seen, plot = Watch(page, TEXT_JS, f"Selected: {label} "), Watch(page, LEGEND_JS, label)
+            seen, plot = Watch(page, TEXT_JS, f"Selected {label}:"), Watch(page, LEGEND_JS, label)
             option.click()
             drawn.append(seen.seconds())
             plotted.append(plot.seconds())
@@ -224,17 +275,29 @@ def measure_in_process(context, preset: str, store: str, workers: int, repeats: 
         page.get_by_role("tab", name="Pareto", exact=True).click()
         rho_id = page.locator("label", has_text="log₁₀ ρ").first.get_attribute("for")
         rho_box = page.locator(f"[id='{rho_id}']").locator("xpath=..").locator("input.mantine-NumberInput-input")
-        new_point, latencies = [], []
+        new_point, latencies, failures = [], [], []
         for i in range(repeats):
             studio.jobs.wait_idle(120)
             with studio.state.lock:
-                next_id = 1 + max([p.point_id for p in studio.state.points.values()] or [0])
+                known = {p.point_id for p in studio.state.points.values()}
             studio.set_weights(NEW_POINT_WEIGHTS[i % len(NEW_POINT_WEIGHTS)])  # far from the stored ones
             time.sleep(0.3)
-            row = Watch(page, CELL_JS, f"Point {next_id}")
+            starts = studio.jobs.starts["point"]
+            row = Watch(page, NEW_ROW_JS, json.dumps(sorted(known)))
             page.get_by_role("button", name="Compute point", exact=True).click()
-            k = 0
-            while not any(p.point_id == next_id for p in list(studio.state.points.values())):
+            deadline = time.perf_counter() + 120.0
+            k, new_id = 0, None
+            while new_id is None:
+                with studio.state.lock:
+                    fresh = [p.point_id for p in studio.state.points.values() if p.point_id not in known]
+                    error = studio.state.error
+                if fresh:
+                    new_id = fresh[0]
+                    break
+                finished = studio.jobs.starts["point"] > starts and not studio.jobs.is_busy("point")
+                if finished or time.perf_counter() > deadline:  # the job failed (or never ended): no point
+                    failures.append(error or "no point within 120 s")
+                    break
                 k += 1
                 log_rho = -4.0 + 0.05 * (k % 40)
                 with studio.state.lock:
@@ -245,8 +308,10 @@ def measure_in_process(context, preset: str, store: str, workers: int, repeats: 
                 rho_box.fill(f"{log_rho:.2f}")
                 rho_box.press("Enter")
                 latencies.append(seen.seconds(timeout_s=20))
-            new_point.append(row.seconds())
+            if new_id is not None:  # from the click until its row is in the page
+                new_point.append(row.seconds())
         out["new_point_s"], out["ui_roundtrip_during_job_s"] = new_point, latencies
+        out["new_point_failures"] = failures
         page.close()
     finally:
         app.stop()
@@ -294,12 +359,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nCOP Studio latency, preset {args.preset!r}, {args.workers} workers, {os.cpu_count()} CPUs")
     print(_row("start: HTTP answers (interpreter, imports, build)", [s["http"] for s in starts], None))
     print(_row("start: page load -> websocket up", [s["page_connected"] for s in starts], None))
-    print(_row("start: page load -> interactive", [s["page_ready"] for s in starts], None))
+    print(_row("start: page load -> interactive", [s["page_ready"] for s in starts], 3.0))
     print(_row("start: process start -> interactive page", [s["interactive"] for s in starts], 5.0))
-    print(_row("cached point: drawn (click -> status line)", rest["select_drawn_s"], 0.5))
+    print(_row("second tab: page load -> points table", rest["second_tab_s"], 2.0))
+    print(_row("reload: page load -> points table", rest["reload_s"], 2.0))
+    print(_row("cached point: drawn (click -> status line)", rest["select_drawn_s"], 0.3))
     print(_row("cached point: box plots in the browser", rest["select_plots_s"], None))
     print(_row("new point: click -> row in the points table", rest["new_point_s"], 3.0))
     print(_row("UI round trip (ρ slider) while it computes", rest["ui_roundtrip_during_job_s"], None))
+    if rest["new_point_failures"]:
+        print(f"new points that failed: {rest['new_point_failures']}")
     return 0
 
 

@@ -157,8 +157,9 @@ def figure_download_script(tag: str, fmt: str, filename: str) -> str:
 
 
 def install_page_scripts(server: viser.ViserServer) -> None:
-    """The tab title and the keyboard shortcut (see :data:`PAGE_SCRIPT`), for every tab."""
-    run_javascript(server.gui, PAGE_SCRIPT)
+    """The tab title and the keyboard shortcut (see :data:`PAGE_SCRIPT`), in every tab once it is
+    connected (a script queued before a tab connects was not run by viser 1.1.1's client)."""
+    server.on_client_connect(lambda client: run_javascript(client, PAGE_SCRIPT))
 
 
 # ----------------------------------------------------------------------------------- status
@@ -247,7 +248,7 @@ def status_markdown(s: AppState) -> str:
 
 def populate_status_panel(server: viser.ViserServer, state: AppState, studio: Studio) -> Panel:
     """Top of the control panel: status line, progress bar, the selected trajectory, Cancel."""
-    with server.gui.add_folder("Status", order=0):
+    with server.gui.add_folder("Status", order=0) as folder:
         status = server.gui.add_markdown("Starting…")
         bar = server.gui.add_progress_bar(0.0, animated=False)
         selected = server.gui.add_dropdown(
@@ -297,7 +298,7 @@ def populate_status_panel(server: viser.ViserServer, state: AppState, studio: St
         "status",
         frozenset({"status", "progress", "points", "selection", "problem", "error"}),
         draw,
-        {"status": status, "progress": bar, "trajectory": selected, "cancel": cancel},
+        {"status": status, "progress": bar, "trajectory": selected, "cancel": cancel, "folder": folder},
     )
 
 
@@ -766,10 +767,16 @@ def populate_points_panel(server: viser.ViserServer, state: AppState, studio: St
 
 
 # ----------------------------------------------------------------------------------- view
-def populate_animation_panel(server: viser.ViserServer, state: AppState, studio: Studio, scene: SceneView) -> Panel:
-    """Play/pause (also the space bar), time scrubber, speed, fit-all camera."""
+def populate_animation_panel(
+    server: viser.ViserServer, state: AppState, studio: Studio, scene: SceneView, play_folder=None
+) -> Panel:
+    """Play/pause (also the space bar; in ``play_folder`` if given, e.g. the always visible status
+    folder, so that the key finds it whatever tab is open), time scrubber, speed, fit-all camera."""
+    with play_folder if play_folder is not None else server.gui.add_folder("Animation"):
+        play = server.gui.add_button(
+            "Pause", color="gray", hint="Play or pause the quadrotor flying the selection (space bar)"
+        )
     with server.gui.add_folder("Animation"):
-        play = server.gui.add_button("Pause", hint="Play or pause the quadrotor flying the selection (space bar)")
         duration = float(state.problem.trajectory.duration_s)
         time_slider = server.gui.add_slider(
             "Time [s]", min=0.0, max=duration, step=0.02, initial_value=0.0, hint="Flight time shown, s (pauses)"

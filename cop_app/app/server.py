@@ -164,10 +164,8 @@ def build_app(
     state = studio.state
     # The scene is drawn first in every redraw: a control updated in the same redraw then proves
     # (websocket messages keep their order) that the scene update reached the browser before it.
-    panel_list: list[panels.Panel] = [
-        panels.populate_scene(scene, studio),
-        panels.populate_status_panel(server, state, studio),
-    ]
+    status = panels.populate_status_panel(server, state, studio)
+    panel_list: list[panels.Panel] = [panels.populate_scene(scene, studio), status]
     tabs = server.gui.add_tab_group()
     with tabs.add_tab("Plan"):
         panel_list.append(panels.populate_problem_panel(server, state, studio))
@@ -176,7 +174,9 @@ def build_app(
         panel_list.append(panels.populate_weights_panel(server, state, studio))
         panel_list.append(panels.populate_points_panel(server, state, studio))
     with tabs.add_tab("View"):
-        panel_list.append(panels.populate_animation_panel(server, state, studio, scene))
+        panel_list.append(
+            panels.populate_animation_panel(server, state, studio, scene, play_folder=status.handles["folder"])
+        )
         panel_list.append(panels.populate_layers_panel(server, state, studio, scene))
         panel_list.append(panels.populate_trajectories_panel(server, state, studio))
     with tabs.add_tab("Export"):
