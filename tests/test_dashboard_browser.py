@@ -326,6 +326,7 @@ def test_the_inset_draws_coloured_points_and_a_click_selects_one(app, browser_co
     its colour where the client's own camera projects it, and a click there selects its point."""
     ARTIFACTS.mkdir(exist_ok=True)
     for viewport in ({"width": 1280, "height": 800}, {"width": 1920, "height": 1080}):
+        app.studio.select("init")  # INIT is not in the inset: no sphere is enlarged as the selection
         before = set(app.server.get_clients())
         inset_page = open_page(browser_context, app, viewport)
         try:
