@@ -14,6 +14,7 @@ RK4 (dt = 10 ms) against DOP853 (rtol 1e-10, atol 1e-12), relative error of F_Pi
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import subprocess
@@ -30,7 +31,7 @@ from cop_app.controller import lee_control
 from cop_app.flight import NZ, CompiledFlight, FlightStructure, _closed_loop, get_flight
 from cop_app.model import NP, NU, NX, hover_input
 
-SEEDS_ALL = np.eye(7)
+SEEDS_ALL = np.eye(8)
 """Unit seeds of the 7 outputs (F_Pi, F_Theta, F_E2LOG, g_rotor, g_end x, y, z)."""
 
 
@@ -221,8 +222,8 @@ def test_pi_and_theta_match_finite_differences_of_whole_flights(demo_flight, dem
 
 # ----------------------------------------------------------------------------- 3. gradients vs FD
 def _vjp_jacobian(flight: CompiledFlight, z, start, target) -> np.ndarray:
-    """(7, n_dec) d(F, g)/dz from the vector-Jacobian product with unit seeds, 3 columns per call."""
-    rows = [flight.vjp(z, start, target, SEEDS_ALL[:, i : i + 3])[2] for i in range(0, 7, 3)]
+    """(8, n_dec) d(F, g)/dz from the vector-Jacobian product with unit seeds, 3 columns per call."""
+    rows = [flight.vjp(z, start, target, SEEDS_ALL[:, i : i + 3])[2] for i in range(0, 8, 3)]
     return np.vstack(rows)
 
 
@@ -238,7 +239,7 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
     start, target = _ends(demo_preset)
     F0, g0 = demo_flight.objectives(z, start, target)
     J = _vjp_jacobian(demo_flight, z, start, target)
-    assert J.shape == (7, s.n_dec)
+    assert J.shape == (8, s.n_dec)
 
     h = 1e-4
     fd = np.empty_like(J)
@@ -248,7 +249,7 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
         Fp, gp = demo_flight.objectives(z + e, start, target)
         Fm, gm = demo_flight.objectives(z - e, start, target)
         fd[:, i] = (np.concatenate([Fp, gp]) - np.concatenate([Fm, gm])) / (2 * h)
-    names = ["F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "g_end_x", "g_end_y", "g_end_z"]
+    names = ["F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "g_end_x", "g_end_y", "g_end_z", "g_envelope"]
     for k, name in enumerate(names):
         assert np.linalg.norm(J[k]) > 0, f"{name}: zero gradient"
         err = np.linalg.norm(J[k] - fd[k]) / np.linalg.norm(J[k])
@@ -257,7 +258,7 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
     # the vjp's own F, g are the objectives'; a mixed seed is the same combination of rows. The
     # constraints come from the plain flight there and from the sensitivity flight here: the same
     # arithmetic in another order, so the end offsets (r(T) - target, r ~ 1 m) agree to a few ulp of 1 m
-    w = np.random.default_rng(7).normal(size=(7, 2))
+    w = np.random.default_rng(7).normal(size=(8, 2))
     F, g, rows = demo_flight.vjp(z, start, target, w)
     np.testing.assert_allclose(F, F0, rtol=1e-14)
     np.testing.assert_allclose(g, g0, rtol=1e-13, atol=1e-14)
@@ -321,7 +322,7 @@ def test_hover_trajectory_stays_exactly_at_hover(demo_flight, demo_preset, start
     np.testing.assert_allclose(Z[:, 0], reference.initial_state(start), atol=1e-15)
     assert np.max(np.abs(Z - Z[:, :1])) < 1e-12
     np.testing.assert_allclose(nom["U"], np.tile(hover_input(demo_preset.vehicle)[:, None], Z.shape[1]), rtol=1e-12)
-    np.testing.assert_allclose(nom["g"][1:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(nom["g"][1:4], 0.0, atol=1e-12)
     assert abs(nom["F"][2]) < 1e-9
     fl = demo_flight.flight(z, start, start, demo_preset.vehicle.p_nominal)
     assert np.max(np.abs(fl["Z"] - Z[:, :1])) < 1e-12
@@ -357,7 +358,9 @@ def test_second_instance_loads_the_cached_library(demo_flight, demo_preset):
 
 
 def _plant_cache(directory, libraries: dict, old_key: str, new_key: str, victim: str, content) -> dict:
-    """Copy every library into a fresh cache under ``new_key``, ``content(bytes)`` for the victim.
+    """Copy every library with its checksum sidecar into a fresh cache under ``new_key``,
+    ``content(bytes)`` for the victim, whose sidecar is the checksum *of the planted bytes*: the
+    checksum check passes, so the case reaches the loader (``casadi.external``) and its fallback.
 
     The structure key may depend on the build flags, so the copies are renamed to the key the
     loader will look for. Returns the planted paths by function name.
@@ -366,7 +369,9 @@ def _plant_cache(directory, libraries: dict, old_key: str, new_key: str, victim:
     for name, path in libraries.items():
         data = path.read_bytes()
         planted[name] = directory / path.name.replace(old_key, new_key)
-        planted[name].write_bytes(content(data) if name == victim else data)
+        written = content(data) if name == victim else data
+        planted[name].write_bytes(written)
+        planted[name].with_suffix(".sha256").write_text(hashlib.sha256(written).hexdigest())
     return planted
 
 
@@ -436,7 +441,10 @@ _TRUNCATED_SCRIPT = textwrap.dedent(
     key = FlightStructure(preset).structure_key()
     for name, path in good.items():
         data = path.read_bytes()
-        (fresh / path.name.replace(build.key, key)).write_bytes(data[: len(data) // 2] if name == victim else data)
+        copy = fresh / path.name.replace(build.key, key)
+        copy.write_bytes(data[: len(data) // 2] if name == victim else data)
+        # every sidecar as built: the victim's no longer matches its truncated bytes
+        copy.with_suffix(".sha256").write_text(path.with_suffix(".sha256").read_text())
     first = CompiledFlight(preset).build
     assert first.libraries[victim] == fresh / good[victim].name.replace(build.key, key), first.libraries
     print(first.mode, CompiledFlight(preset).build.mode, flush=True)
@@ -445,7 +453,9 @@ _TRUNCATED_SCRIPT = textwrap.dedent(
 
 
 def test_truncated_cached_library_is_rebuilt_not_crashing(demo_flight, tmp_path):
-    """A half-length copy of a valid library (ELF header intact) in a fresh cache is rebuilt.
+    """A half-length copy of a valid library (ELF header intact) in a fresh cache, beside the
+    sidecar written when it was built, is rebuilt: the checksum check catches it before ``dlopen``
+    (loading it would kill the process with SIGBUS: measured for 33-99 % truncations).
 
     Everything runs in a new interpreter, so that a crash of the loader fails this test, not the
     session; it copies the libraries its own code loads from the session cache (built by
@@ -460,11 +470,7 @@ def test_truncated_cached_library_is_rebuilt_not_crashing(demo_flight, tmp_path)
         timeout=600,
         check=False,
     )
-    if proc.returncode == -signal.SIGBUS:
-        pytest.xfail(
-            "known bug: CompiledFlight dlopens a cached library unchecked; a truncated ELF file kills the "
-            "process with SIGBUS (measured for 33-99 % truncations of every library) instead of being rebuilt"
-        )
+    assert proc.returncode != -signal.SIGBUS, "a truncated library was loaded unchecked (SIGBUS)"
     assert proc.returncode == 0, f"return code {proc.returncode}: {proc.stderr[-2000:]}"
     assert proc.stdout.split() == ["compiled-built", "compiled-cached"], proc.stdout + proc.stderr
 
