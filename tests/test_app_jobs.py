@@ -345,3 +345,46 @@ def test_points_csv_and_delete_a_point(studio):
     assert studio.store.get_point(point_id) is None
     assert studio.state.selected != name
     assert "not a stored point" in studio.delete_point("cop")  # stages cannot be deleted
+
+
+def test_an_infeasible_point_shows_its_reason_and_is_not_exported(studio):
+    """Envelope results: the table shows the measured envelope; an infeasible point is greyed with the
+    violated limit, named in the status, and refused by the export (no plan file); a result stored
+    before the envelope existed (``envelope == {}``) shows dashes."""
+    import dataclasses
+
+    from cop_app.app.panels import points_html, status_markdown
+    from cop_app.pipeline import StageResult
+
+    s = studio.state
+    with s.lock:
+        cop = s.stages["cop"]
+        reason = "tilt_max_deg: 50.2° > 45°"
+        bad = dataclasses.replace(cop.result, status="infeasible", message=reason)
+        old = dataclasses.replace(cop.result, envelope={})
+        s.points["point-998"] = StageResult("point-998", bad, cop.weights, cop.rho, False, 998)
+        s.points["point-997"] = StageResult("point-997", old, cop.weights, cop.rho, False, 997)
+        selected = s.selected
+        s.selected = "point-998"
+        try:
+            table = points_html(s)
+            status = status_markdown(s)
+            row = next(r for r in table.split("<tr")[1:] if '">Point 998' in r)
+            old_row = next(r for r in table.split("<tr")[1:] if '">Point 997' in r)
+        finally:
+            s.selected = selected
+    try:
+        import html
+
+        assert 'class="bad"' in row and html.escape(reason) in row and "infeasible" in row
+        assert f"{cop.result.envelope['tracking_error_max_m']:.3g}" in table  # the measured envelope
+        assert old_row.count("<td>–</td>") >= 4  # no envelope: dashes, no error
+        assert html.escape(reason) in status and "Not a usable plan" in status
+        delivered = []
+        assert not studio.request_export("point-998", "csv", lambda name, data: delivered.append(name))
+        assert "not a usable plan" in studio.state.error and reason in studio.state.error and not delivered
+    finally:
+        with s.lock:
+            s.points.pop("point-998", None)
+            s.points.pop("point-997", None)
+            s.error = ""

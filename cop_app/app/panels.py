@@ -30,6 +30,7 @@ from cop_app.app.controller import TARGET_FIELDS, TARGET_UNITS, Studio, infeasib
 from cop_app.app.scene import TUBE_MAX_RADIUS_M, SceneView, lambda_scale
 from cop_app.app.state import RHO_LOG10_RANGE, AppState
 from cop_app.config import available_presets
+from cop_app.optimize import STATUS_OK
 from cop_app.pipeline import SINGLE_STAGES, STAGES
 
 OBJECTIVES = ("F_Π [m·s]", "F_Θ [(rev/s)²·s]", "F_E2LOG [–]")
@@ -589,7 +590,8 @@ def points_rows(s: AppState) -> list[dict]:
     return rows
 
 
-OK_STATUSES = ("converged", "max_evals", "max_time")
+OK_STATUSES = STATUS_OK
+"""Statuses of a usable result (the optimiser's own list)."""
 
 TABLE_STYLE = (
     "<style>.cop-points{border-collapse:collapse;font-size:0.7em;width:100%}"
