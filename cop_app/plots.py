@@ -661,6 +661,12 @@ def pareto_figure(
     axis_type = "log" if scale == "log" else "linear"
     fig.update_xaxes(title_text=titles[axes[0]], type=axis_type, exponentformat="power")
     fig.update_yaxes(title_text=titles[axes[1]], type=axis_type, exponentformat="power")
+    if scale == "log":  # plotly's own log ticks label the in-between digits ("2", "5")
+        drawn = np.array([transform(np.asarray(p["F"], dtype=float)[None, :])[0] for p in points]).reshape(-1, 3)
+        for update, i in ((fig.update_xaxes, ix), (fig.update_yaxes, iy)):
+            tickvals, ticktext = log_ticks(drawn[:, i])
+            if tickvals:
+                update(tickvals=tickvals, ticktext=ticktext)
     if hidden:
         fig.add_annotation(
             text=f"{hidden} point(s) with a value ≤ 0 cannot be drawn on a log axis: choose linear",

@@ -216,6 +216,9 @@ def test_pareto_figure_log_and_normalised_scales() -> None:
     fig = plots.pareto_figure(points, utopia, nadir, scale="log")
     assert fig.layout.xaxis.type == "log" and fig.layout.yaxis.type == "log"
     assert fig.layout.yaxis.title.text.startswith("λ_min = −F_E2LOG")
+    ticks = list(fig.layout.yaxis.tickvals)  # own ticks spanning the drawn λ_min (2 and 3), no stray digits
+    assert min(ticks) <= 2.0 * 1.1 and max(ticks) >= 3.0 / 1.1
+    assert list(fig.layout.yaxis.ticktext) == plots.log_ticks(np.array([3.0, 2.0]))[1]
     cop = next(t for t in fig.data if t.name == "COP")
     assert (cop.x[0], cop.y[0]) == (1.0, 3.0)  # E2LOG drawn as λ_min = −F_E2LOG
     e2 = next(t for t in fig.data if t.name == "E2LOG")

@@ -166,7 +166,7 @@ def scene_bounds(problem, with_pareto: bool = True) -> tuple[np.ndarray, np.ndar
     return lo, hi
 
 
-def fit_camera(lo: np.ndarray, hi: np.ndarray, fov_rad: float, aspect: float, margin: float = 1.08):
+def fit_camera(lo: np.ndarray, hi: np.ndarray, fov_rad: float, aspect: float, margin: float = 1.15):
     """Camera ``(position, look_at)`` [m] that keeps the box ``lo``..``hi`` in view.
 
     The bounding sphere of the box must fit the narrower of the vertical field of view ``fov_rad``
@@ -406,11 +406,11 @@ class SceneView:
             for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
                 pos = origin + 1.12 * e[i]
                 self.pareto[f"_label{i}"] = scene.add_label(
-                    f"/pareto/axis{i}", f"{text} (nadir 1)", position=tuple(pos), font_screen_scale=0.8
+                    f"/pareto/axis{i}", text, position=tuple(pos), font_screen_scale=0.8
                 )
             self.pareto["_title"] = scene.add_label(
                 "/pareto/title",
-                "Pareto inset: utopia at this corner (0), click a sphere to select",
+                "Pareto (utopia 0, nadir 1): click",
                 position=tuple(origin - np.array([0.0, 0.0, 0.12])),
                 anchor="top-left",
                 font_screen_scale=0.8,
