@@ -96,7 +96,10 @@ TABLE_TIMELINE_JS = """
   const poll = () => {
     const tabs = [...document.querySelectorAll('[role=tab]')];
     const pareto = tabs.find((t) => t.textContent.trim() === 'Pareto');
-    if (pareto && pareto.getAttribute('aria-selected') !== 'true') pareto.click();
+    if (pareto && pareto.getAttribute('aria-selected') !== 'true') {  // viser's tabs take pointer events
+      for (const type of ['pointerdown', 'mousedown', 'pointerup', 'mouseup', 'click'])
+        pareto.dispatchEvent(new (type.startsWith('pointer') ? PointerEvent : MouseEvent)(type, {bubbles: true, button: 0}));
+    }
     const cells = new Set([...document.querySelectorAll('.cop-points td')].map((e) => e.textContent));
     if (labels.every((l) => [...cells].some((c) => c.startsWith(l)))) window.__table = performance.now();
     else requestAnimationFrame(poll);
@@ -219,6 +222,7 @@ def measure_second_tab(context, app, repeats: int) -> dict:
     tabs, reloads = [], []
     for _ in range(repeats):
         page = context.new_page()
+        page.bring_to_front()  # a background tab gets no animation frames
         page.add_init_script(script)
         try:
             page.goto(app.url)
@@ -248,6 +252,7 @@ def measure_in_process(context, preset: str, store: str, workers: int, repeats: 
         studio.jobs.wait_idle(120)
         app.scene.playing = False  # the flying quadrotor costs software WebGL most of its frames
         out.update(measure_second_tab(context, app, repeats))
+        page.bring_to_front()
         page.get_by_role("tab", name="Tracking", exact=True).click()
 
         # 3. select cached points, alternately: click (pointerdown) -> status line names it / box plot shows it
