@@ -406,7 +406,7 @@ def _build_section(cls: type, values: Mapping[str, Any], prefix: str):
     if unknown:
         raise PresetError(f"{prefix}.{unknown[0]}: unknown key; allowed keys: {', '.join(fields)}")
     hints = typing.get_type_hints(cls)
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     for name, value in values.items():
         f, key, hint = fields[name], f"{prefix}.{name}", hints[name]
         if value is None and type(None) in typing.get_args(hint):

@@ -85,6 +85,11 @@ def enabled(env: EnvelopeLimits, family: str) -> bool:
     return value is not None and value is not False
 
 
+def _limit(env: EnvelopeLimits, family: str) -> float:
+    """The numeric limit of an enabled family."""
+    return float(getattr(env, LIMIT_KEY[family]))
+
+
 def symbolic_terms(preset: Preset, Z, U, ref_pos, ref_vel, ref_acc, ref_jerk) -> dict:
     """Normalised constraint terms (each ``<= 0`` when satisfied), by family, for enabled families.
 
@@ -116,9 +121,12 @@ def symbolic_terms(preset: Preset, Z, U, ref_pos, ref_vel, ref_acc, ref_jerk) ->
                 rows += [P[i, :] - hi, lo - P[i, :]]
         out["box"] = rows
     if enabled(env, "tracking_error"):
-        out["tracking_error"] = [sq(r - ref_pos[0:3, :]) / env.tracking_error_max_m**2 - 1.0]
+        out["tracking_error"] = [sq(r - ref_pos[0:3, :]) / _limit(env, "tracking_error") ** 2 - 1.0]
     if enabled(env, "speed"):
-        out["speed"] = [sq(vel) / env.speed_max_m_s**2 - 1.0, sq(ref_vel[0:3, :]) / env.speed_max_m_s**2 - 1.0]
+        out["speed"] = [
+            sq(vel) / _limit(env, "speed") ** 2 - 1.0,
+            sq(ref_vel[0:3, :]) / _limit(env, "speed") ** 2 - 1.0,
+        ]
     thrust_dir = [2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)]  # R e3
     t_ref = [ref_acc[0, :], ref_acc[1, :], ref_acc[2, :] + g]  # reference thrust vector / m
     t2 = t_ref[0] * t_ref[0] + t_ref[1] * t_ref[1] + t_ref[2] * t_ref[2]
@@ -126,22 +134,22 @@ def symbolic_terms(preset: Preset, Z, U, ref_pos, ref_vel, ref_acc, ref_jerk) ->
         spec = v.kf * (U[0, :] + U[1, :] + U[2, :] + U[3, :]) / v.mass_kg  # specific thrust, m/s^2
         acc = [spec * thrust_dir[0], spec * thrust_dir[1], spec * thrust_dir[2] - g]
         a2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]
-        amax2 = env.acceleration_max_m_s2**2
+        amax2 = _limit(env, "acceleration") ** 2
         out["acceleration"] = [a2 / amax2 - 1.0, sq(ref_acc[0:3, :]) / amax2 - 1.0]
     if enabled(env, "tilt"):
-        c_max = math.cos(math.radians(env.tilt_max_deg))
+        c_max = math.cos(math.radians(_limit(env, "tilt")))
         # (1 - cos theta) / (1 - cos theta_max) - 1: monotone in theta on [0, pi]; |t| > 0 whenever
         # the reference does not ask for free fall
         c_ref = t_ref[2] / t2**0.5
         out["tilt"] = [(1.0 - thrust_dir[2]) / (1.0 - c_max) - 1.0, (1.0 - c_ref) / (1.0 - c_max) - 1.0]
     if enabled(env, "body_rate_xy"):
-        wmax2 = env.body_rate_xy_max_rad_s**2
+        wmax2 = _limit(env, "body_rate_xy") ** 2
         j = ref_jerk[0:3, :]
         tj = t_ref[0] * j[0, :] + t_ref[1] * j[1, :] + t_ref[2] * j[2, :]
         b3dot2 = (sq(j) - tj * tj / t2) / t2
         out["body_rate_xy"] = [(w[0, :] * w[0, :] + w[1, :] * w[1, :]) / wmax2 - 1.0, b3dot2 / wmax2 - 1.0]
     if enabled(env, "yaw_rate"):
-        ymax2 = env.yaw_rate_max_rad_s**2
+        ymax2 = _limit(env, "yaw_rate") ** 2
         out["yaw_rate"] = [w[2, :] * w[2, :] / ymax2 - 1.0, ref_vel[3, :] * ref_vel[3, :] / ymax2 - 1.0]
     return out
 
@@ -202,7 +210,8 @@ def violations(preset: Preset, measured: dict[str, float], rel_tol: float = 1e-3
 
     ``rel_tol`` forgives the solver's constraint tolerance (0.1 % of the limit; 1 mm for the box).
     """
-    env, out = preset.envelope, []
+    env = preset.envelope
+    out: list[str] = []
     if not measured:
         return out
     for family in FAMILIES:

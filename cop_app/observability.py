@@ -73,6 +73,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any, TypeAlias
 
 import casadi as ca
 import numpy as np
@@ -82,17 +83,13 @@ from cop_app.model import NP, NU, NX, dynamics, specific_force_body
 
 NXA = NX + NP
 """Augmented state dimension (r, v, q, omega, kf, km)."""
-NH = 9
-"""Measurement dimension (position 3, accelerometer 3, gyroscope 3)."""
-PARAM_SLICE = slice(NX, NXA)
-"""Rows/columns of the parameters (kf, km) in the augmented Gramian."""
 
 _LAMBDA_EPS = 1e-30
 """Default epsilon under the square root of :func:`lambda_min_sym2` (bias at most 1e-15)."""
 _SCHUR_REL_EPS = 1e-9
 """Tikhonov term of the Schur complement, relative to the mean diagonal of W_xx."""
 
-Matrix = ca.SX | ca.MX | ca.DM | np.ndarray
+Matrix: TypeAlias = Any
 """What the matrix helpers accept: CasADi symbols or numbers, or numpy arrays."""
 
 

@@ -82,6 +82,7 @@ class Goal:
             from cop_app.front import achievement
 
             return achievement(F, self.reference, self.utopia, self.nadir, self.weights, self.rho, self.normalised)
+        assert self.anchor is not None and x is not None, "the feasibility goal needs an anchor and x"
         return float(np.sum((x[: len(self.anchor)] - np.asarray(self.anchor)) ** 2))
 
 
@@ -384,6 +385,7 @@ def _guarded(ev: _Evaluator, callback):
 
 
 def _result(ev: _Evaluator, status, message, method, t0, x0) -> OptimizationResult:
+    assert ev.best is not None, "optimize evaluates x0 before it can end"
     (feasible, _, _), x, F, g, U, violation = ev.best
     measured: dict[str, float] = {}
     if np.all(np.isfinite(F)):
