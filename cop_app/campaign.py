@@ -27,9 +27,20 @@ paper's box plots do. Diverged flights and failed EKF runs are NaN, counted and 
 
 Outputs in ``out_dir``: ``report.html``, ``results.json`` (setup, findings, per-target numbers),
 ``tracking.csv`` (target, kind, level, flight, error_m), ``estimation.csv`` (target, kind, run,
-rel_std_kf, rel_std_km, rel_err_kf, rel_err_km, status). Deviation: the random initial way-points use
-the preset's ``planning.seed`` for every target (so a campaign target shares its stored results with
-the same target planned in the app); the initial trajectories still differ through their targets.
+rel_std_kf, rel_std_km, rel_err_kf, rel_err_km, status), each with a ``cop_accepted`` column (``yes``/``no``
+on COP rows).
+
+**Initial trajectories.** Each target draws its own random initial way-points: target i plans with
+``planning.seed = init_seed(seed, i)`` (:func:`init_seed`, from the campaign seed and the index), as the
+paper's campaign used different initial trajectories; the seed is part of the target's problem (and
+its store key) and recorded in the results. ``per_target_init=False`` uses the preset's
+``planning.seed`` for every target instead (then a campaign target shares its stored results with the
+same target planned in the app).
+
+**COP kinds.** Statistics of COP use the targets whose a_COP the posterior filter accepted; the rejected
+a_COP are evaluated too and reported beside them as ``cop_rejected`` ("COP (rejected)"), with their
+count, never in COP's numbers (:mod:`cop_app.report`). Per target the results give how far each stage's
+point is from a_INIT (:func:`distance_from_init`).
 """
 
 from __future__ import annotations
@@ -74,10 +85,13 @@ __all__ = [
     "TargetFailure",
     "campaign_targets",
     "compute_target",
+    "distance_from_init",
+    "init_seed",
     "evaluation_key",
     "main",
     "run_campaign",
     "run_campaign_cli",
+    "target_problems",
 ]
 
 log = logging.getLogger(__name__)
@@ -91,7 +105,7 @@ EVALUATED_KINDS: tuple[str, ...] = ("init", "pi", "theta", "e2log", "sis", "cop"
 EVAL_BLOB = "campaign-eval"
 """Name of the store blob holding one target's evaluations."""
 
-CAMPAIGN_VERSION = 1
+CAMPAIGN_VERSION = 2
 """Bumped when the content of :data:`EVAL_BLOB` changes; part of :func:`evaluation_key`."""
 
 U_SIS_RHO = 1e-4
@@ -142,6 +156,46 @@ def campaign_targets(preset: Preset, n: int, seed: int) -> np.ndarray:
     return targets
 
 
+def init_seed(seed: int, index: int) -> int:
+    """Seed of target ``index``'s random initial way-points in a campaign with target seed ``seed``:
+    ``numpy.random.SeedSequence([seed, index])``'s first 32-bit word, masked to [0, 2^31 − 1]."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def target_problems(preset: Preset, targets: np.ndarray, seed: int, per_target_init: bool = True) -> list[Preset]:
+    """The problem of each campaign target: the preset with the target fixed and, with
+    ``per_target_init``, ``planning.seed = init_seed(seed, i)``."""
+    out = []
+    for i, tgt in enumerate(np.asarray(targets, float)):
+        p = preset.with_changes(planning={"seed": init_seed(seed, i)}) if per_target_init else preset
+        out.append(pipeline.problem_for(p, tgt))
+    return out
+
+
+def distance_from_init(flight, stages: Mapping[str, pipeline.StageResult]) -> dict[str, dict]:
+    """Per stage: how far its point is from a_INIT and where in its run it was found.
+
+    ``scaled``: ‖x − x_INIT‖₂ in the optimiser's variables scaled to [0, 1] over the admissible box
+    (:func:`cop_app.optimize.decision_bounds`; the box diagonal is √n); ``rms``: the same divided by
+    √n; ``iterate``: 1-based index of the evaluation in the stage's history that holds the point;
+    ``evaluations``: the history's length.
+    """
+    from cop_app.optimize import decision_bounds
+
+    if "init" not in stages:
+        return {}
+    lo, hi = decision_bounds(flight)
+    x0 = (np.asarray(stages["init"].z, float) - lo) / (hi - lo)
+    out = {}
+    for name, st in stages.items():
+        x = (np.asarray(st.z, float) - lo) / (hi - lo)
+        d = float(np.linalg.norm(x - x0))
+        hz = np.asarray(st.result.history.get("z", np.zeros((0, x.size))), float).reshape(-1, x.size)
+        k = int(np.argmin(np.linalg.norm(hz - st.z, axis=1))) + 1 if len(hz) else 0
+        out[name] = {"scaled": d, "rms": d / math.sqrt(x.size), "iterate": k, "evaluations": len(hz)}
+    return out
+
+
 def evaluation_key(preset: Preset) -> str:
     """Hash of everything that changes the evaluations but not the planning (``evaluation``,
     ``estimation``, the evaluated kinds, the model and campaign versions)."""
@@ -179,7 +233,7 @@ class CampaignEntry:
     payoff: np.ndarray
     """(3, 3) row j = a_j^O (pi, theta, e2log), column i = F_i."""
     cop_accepted: bool
-    """The posterior filter kept a_COP (U_SIS and F_E2LOG below INIT's)."""
+    """The posterior filter kept a_COP (U_SIS and F_E2LOG below INIT's by ``planning.filter_min_improvement``)."""
     rho_normalised: bool
     evaluations: dict[str, dict]
     """kind -> :func:`cop_app.evaluation.summary` payload."""
@@ -192,6 +246,10 @@ class CampaignEntry:
     source: str = "computed"
     """``"computed"`` in this run or ``"loaded"`` from the store."""
     stages_from_store: list[str] = field(default_factory=list)
+    init_seed: int | None = None
+    """Seed of the target's random initial way-points (its ``planning.seed``)."""
+    distance: dict[str, dict] = field(default_factory=dict)
+    """stage -> :func:`distance_from_init` of its point."""
 
     def u_sis(self, F) -> float:
         """U_SIS of objective values F with this target's utopia and nadir."""
@@ -264,6 +322,8 @@ class CampaignResult:
     paths: dict[str, Path]
     status: str
     """``"complete"``, ``"partial"`` (some targets failed) or ``"failed"`` (none finished)."""
+    per_target_init: bool = True
+    """Each target planned from its own random initial way-points (:func:`init_seed`)."""
 
     @property
     def computed(self) -> list[int]:
@@ -363,6 +423,9 @@ def compute_target(
             continue
         evaluations[kind] = evaluation.summary(plan.preset, stage.z, plan.target)
     t_eval = time.perf_counter() - t1
+    from cop_app.flight import get_flight
+
+    distance = distance_from_init(get_flight(plan.preset), plan.stages)
     return {
         "problem_key": plan.problem_key,
         "problem": plan.preset.to_dict(),
@@ -376,6 +439,8 @@ def compute_target(
         "u_sis": {name: float(plan.u_sis(st.F)) for name, st in plan.stages.items()},
         "evaluations": evaluations,
         "evaluation_key": evaluation_key(preset),
+        "init_seed": int(plan.preset.planning.seed),
+        "distance": distance,
         "plan_wall_time_s": float(t_plan),
         "eval_wall_time_s": float(t_eval),
         "wall_time_s": float(time.perf_counter() - t0),
@@ -391,6 +456,8 @@ _BLOB_FIELDS = (
     "u_sis",
     "evaluations",
     "evaluation_key",
+    "init_seed",
+    "distance",
     "plan_wall_time_s",
     "eval_wall_time_s",
     "wall_time_s",
@@ -415,6 +482,8 @@ def _entry(index: int, payload: Mapping, stages: Mapping[str, dict], normalised:
         plan_u_sis={k: float(v) for k, v in payload.get("u_sis", {}).items()},
         source=source,
         stages_from_store=list(payload.get("from_store", [])),
+        init_seed=None if payload.get("init_seed") is None else int(payload["init_seed"]),
+        distance=dict(payload.get("distance", {})),
     )
 
 
@@ -645,6 +714,7 @@ def run_campaign(
     out_dir: Path,
     store: ResultStore | None = None,
     progress: Callable[[CampaignProgress], None] | None = None,
+    per_target_init: bool = True,
 ) -> CampaignResult:
     """Run (or resume) the campaign and write the report, the JSON results and the CSV tables.
 
@@ -660,6 +730,8 @@ def run_campaign(
         store: where finished targets are kept (and found again on a rerun); None: a private store
             ``out_dir/store.sqlite``.
         progress: called with a :class:`CampaignProgress` after every event (e.g. :class:`ProgressLine`).
+        per_target_init: each target its own initial way-points (``planning.seed = init_seed(seed, i)``,
+            default); False: the preset's ``planning.seed`` for all.
 
     Returns:
         A :class:`CampaignResult`; a target whose task raised is a :class:`TargetFailure` in it
@@ -675,7 +747,7 @@ def run_campaign(
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise CampaignError(f"campaign workers: expected an integer >= 0, got {workers!r}")
     all_targets = campaign_targets(preset, targets, seed)
-    problems = [pipeline.problem_for(preset, tgt) for tgt in all_targets]
+    problems = target_problems(preset, all_targets, seed, per_target_init)
     keys = [p.problem_key() for p in problems]
     ev_key = evaluation_key(preset)
     normalised = preset.planning.rho_normalised
@@ -699,7 +771,9 @@ def run_campaign(
             else:
                 todo.append((i, stages))
         if todo:
-            _compute(preset, all_targets, todo, workers, scheduler, store, tracker, entries, failures, normalised)
+            _compute(
+                preset, problems, all_targets, todo, workers, scheduler, store, tracker, entries, failures, normalised
+            )
     finally:
         if own_store:
             store.close()
@@ -720,6 +794,7 @@ def run_campaign(
         seed=int(seed),
         workers=int(workers),
         scheduler=scheduler,
+        per_target_init=bool(per_target_init),
         entries=ordered,
         failures=sorted(failures, key=lambda f: f.index),
         findings=findings,
@@ -727,10 +802,12 @@ def run_campaign(
         paths=paths,
         status=status,
     )
-    _write_csv(paths["tracking"], ["target", "kind", "level", "flight", "error_m"], _tracking_rows(ordered))
+    _write_csv(
+        paths["tracking"], ["target", "kind", "level", "flight", "error_m", "cop_accepted"], _tracking_rows(ordered)
+    )
     _write_csv(
         paths["estimation"],
-        ["target", "kind", "run", "rel_std_kf", "rel_std_km", "rel_err_kf", "rel_err_km", "status"],
+        ["target", "kind", "run", "rel_std_kf", "rel_std_km", "rel_err_kf", "rel_err_km", "status", "cop_accepted"],
         _estimation_rows(ordered),
     )
     result.wall_time_s = time.perf_counter() - t0
@@ -741,9 +818,11 @@ def run_campaign(
     return result
 
 
-def _compute(preset, all_targets, todo, workers, scheduler, store, tracker, entries, failures, normalised) -> None:
+def _compute(
+    preset, problems, all_targets, todo, workers, scheduler, store, tracker, entries, failures, normalised
+) -> None:
     """Run the unfinished targets on the chosen executor; store and collect each as it finishes."""
-    pd = preset.to_dict()
+    pds = [p.to_dict() for p in problems]  # per target: its own planning.seed (and target)
     client = None
     executor: Executor | None = None
     channel = drain = None
@@ -778,7 +857,7 @@ def _compute(preset, all_targets, todo, workers, scheduler, store, tracker, entr
             for i, known in todo:
                 tracker.update("stage", i, running="started")
                 try:
-                    payload = compute_target(pd, all_targets[i].tolist(), i, known, channel)
+                    payload = compute_target(pds[i], all_targets[i].tolist(), i, known, channel)
                 except Exception as exc:
                     fail(i, exc)
                     continue
@@ -786,7 +865,7 @@ def _compute(preset, all_targets, todo, workers, scheduler, store, tracker, entr
             return
         futures: dict[Future, int] = {}
         for i, known in todo:
-            futures[executor.submit(compute_target, pd, all_targets[i].tolist(), i, known, channel)] = i
+            futures[executor.submit(compute_target, pds[i], all_targets[i].tolist(), i, known, channel)] = i
             tracker.update("stage", i, running="queued")
         for fut in as_completed(futures):
             i = futures[fut]
@@ -837,6 +916,9 @@ def results_payload(result: CampaignResult) -> dict:
                 "nadir": e.nadir.tolist(),
                 "payoff": e.payoff.tolist(),
                 "cop_accepted": e.cop_accepted,
+                "init_seed": e.init_seed,
+                "distance_from_init": e.distance,
+                "stage_messages": {n: st.result.message for n, st in e.stages.items()},
                 "tracking_median_m": {
                     k: {f"{lv:g}": _nanmedian(e.tracking_errors(k, lv)) for lv in e.levels} for k in e.evaluations
                 },
@@ -861,6 +943,9 @@ def results_payload(result: CampaignResult) -> dict:
         "seed": result.seed,
         "workers": result.workers,
         "scheduler": result.scheduler,
+        "per_target_init": result.per_target_init,
+        "cop_mode": result.preset.planning.cop_mode,
+        "optimizer": result.preset.planning.optimizer,
         "status": result.status,
         "wall_time_s": result.wall_time_s,
         "compute_time_s": result.compute_time_s,
@@ -869,8 +954,13 @@ def results_payload(result: CampaignResult) -> dict:
         "failures": [{"index": f.index, "target": f.target.tolist(), "message": f.message} for f in result.failures],
         "findings": [f.to_dict() for f in result.findings],
         "statistics": report.statistics(result.entries),
+        "per_target": report.per_target_rows(result.entries),
         "entries": entries,
     }
+
+
+def _accepted_cell(e: CampaignEntry, kind: str) -> str:
+    return ("yes" if e.cop_accepted else "no") if kind == "cop" else ""
 
 
 def _tracking_rows(entries):
@@ -878,7 +968,7 @@ def _tracking_rows(entries):
         for kind in e.evaluations:
             for lv in e.levels:
                 for j, err in enumerate(e.tracking_errors(kind, lv)):
-                    yield [e.index, kind, f"{lv:g}", j, repr(float(err))]
+                    yield [e.index, kind, f"{lv:g}", j, repr(float(err)), _accepted_cell(e, kind)]
 
 
 def _estimation_rows(entries):
@@ -887,7 +977,14 @@ def _estimation_rows(entries):
             std, err = e.estimation_std(kind), e.estimation_error(kind)
             status = np.asarray(e.evaluations[kind]["estimation"]["run_status"]).astype(str)
             for j in range(std.shape[0]):
-                yield [e.index, kind, j, *(repr(float(v)) for v in (*std[j], *err[j])), status[j]]
+                yield [
+                    e.index,
+                    kind,
+                    j,
+                    *(repr(float(v)) for v in (*std[j], *err[j])),
+                    status[j],
+                    _accepted_cell(e, kind),
+                ]
 
 
 def _jsonable(x: Any) -> Any:
@@ -933,13 +1030,22 @@ def run_campaign_cli(
     out: Path | str = Path("campaign-out"),
     store: ResultStore | None = None,
     seed: int = 0,
+    *,
+    optimizer: str | None = None,
+    cop_mode: str | None = None,
+    per_target_init: bool = True,
 ) -> int:
     """``cop-app campaign``: run with a progress line on stderr, print the findings; exit status.
 
-    Returns 0 when every target finished, 1 when some failed (their errors are printed).
+    ``optimizer`` (``gradient``/``cobyla``) and ``cop_mode`` (``paper``/``constrained``) override the
+    preset's ``planning.optimizer`` and ``planning.cop_mode``. Returns 0 when every target finished, 1
+    when some failed (their errors are printed).
     """
     if isinstance(preset, str):
         preset = load_preset(preset)
+    changes = {k: v for k, v in (("optimizer", optimizer), ("cop_mode", cop_mode)) if v is not None}
+    if changes:
+        preset = preset.with_changes(planning=changes)
     result = run_campaign(
         preset,
         targets=targets,
@@ -949,14 +1055,16 @@ def run_campaign_cli(
         out_dir=Path(out),
         store=store,
         progress=ProgressLine(sys.stderr),
+        per_target_init=per_target_init,
     )
+    p = preset.planning
     lines = [
-        f"campaign {preset.name}: {len(result.entries)}/{len(result.targets)} targets "
-        f"({len(result.loaded)} loaded, {len(result.computed)} computed, {len(result.failures)} failed) "
+        f"campaign {preset.name} ({p.optimizer}, COP mode {p.cop_mode}): {len(result.entries)}/{len(result.targets)} "
+        f"targets ({len(result.loaded)} loaded, {len(result.computed)} computed, {len(result.failures)} failed) "
         f"in {result.wall_time_s:.1f} s",
     ]
     for f in result.findings:
-        lines.append(f"  {f.id} {'reproduced' if f.reproduced else 'NOT reproduced'}: {f.statement}")
+        lines.append(f"  {f.id} {f.verdict.upper()}: {f.statement}")
     for fl in result.failures:
         lines.append(f"  target {fl.index} failed: {fl.message}")
     lines.append(f"report: {result.paths['report']}")
@@ -974,11 +1082,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT")
     ap.add_argument("--out", default="campaign-out")
     ap.add_argument("--store", help="result store path (default: OUT/store.sqlite)")
+    ap.add_argument("--optimizer", choices=("gradient", "cobyla"), help="override planning.optimizer")
+    ap.add_argument("--cop-mode", choices=("paper", "constrained"), help="override planning.cop_mode")
+    ap.add_argument(
+        "--shared-init", action="store_true", help="one initial trajectory seed (planning.seed) for every target"
+    )
     args = ap.parse_args(argv)
     try:
         store = ResultStore(args.store) if args.store else None
         try:
-            return run_campaign_cli(args.preset, args.targets, args.workers, args.scheduler, args.out, store, args.seed)
+            return run_campaign_cli(
+                args.preset,
+                args.targets,
+                args.workers,
+                args.scheduler,
+                args.out,
+                store,
+                args.seed,
+                optimizer=args.optimizer,
+                cop_mode=args.cop_mode,
+                per_target_init=not args.shared_init,
+            )
         finally:
             if store is not None:
                 store.close()

@@ -208,6 +208,8 @@ def cmd_campaign(args) -> int:
         Path(args.out),
         _store(args),
         args.seed if args.seed is not None else 0,
+        cop_mode=args.cop_mode,
+        per_target_init=not args.shared_init,
     )
 
 
@@ -270,6 +272,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT (default: local processes)")
     p.add_argument("--optimizer", choices=("gradient", "cobyla"))
+    p.add_argument(
+        "--cop-mode",
+        choices=("paper", "constrained"),
+        help="COP stage: paper (run, then the posterior filter) or constrained (the filter's conditions as constraints)",
+    )
+    p.add_argument(
+        "--shared-init",
+        action="store_true",
+        help="one initial trajectory seed (planning.seed) for every target (default: one per target)",
+    )
     p.add_argument("--out", default="campaign-out")
     p.set_defaults(func=cmd_campaign)
 

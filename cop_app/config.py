@@ -261,6 +261,19 @@ class PlanningOptions:
     init_spread: float = _f(
         0.3, 0.0, 1.0, "", "random initial way-points: fraction of the box around the straight line (1: whole box)"
     )
+    filter_min_improvement: float = _f(
+        0.01,
+        0.0,
+        0.5,
+        "",
+        "posterior filter: a_COP must lower U_SIS and F_E2LOG each by at least this fraction of INIT's value",
+    )
+    cop_mode: str = _f(
+        "paper",
+        doc="COP stage: 'paper' (run, then the posterior filter on its history) or 'constrained' (the filter's "
+        "two conditions as constraints of the run, a deviation)",
+        choices=("paper", "constrained"),
+    )
 
 
 @dataclass(frozen=True)

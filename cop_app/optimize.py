@@ -44,6 +44,12 @@ SOLVER_BACKOFF = (2e-3, 0.9)
 approach an active constraint from outside; without the back-off most of them missed the true
 limits by a few per cent (the end at 10.2-10.8 mm for 10 mm), so a run kept an early feasible
 iterate as its best for dozens of evaluations."""
+CAP_WEIGHTS = (0.5, 0.5, 0.0)
+"""Weights of the capped U_SIS (the SIS stage's, :data:`cop_app.pipeline.SIS_WEIGHTS`)."""
+CAP_RHO = 1e-4
+"""ρ of the capped U_SIS (the posterior filter's measure, :meth:`cop_app.pipeline.PlanResult.u_sis`)."""
+CAP_BACKOFF = 1e-3
+"""The solver is asked for each capped value below cap − 1e-3·|cap| (feasible: below the cap)."""
 STATUS_OK = ("converged", "max_evals", "max_time")
 """Statuses of a usable (feasible) result; others: infeasible, diverged, failed, cancelled."""
 
@@ -55,6 +61,11 @@ class Goal:
     ``kind``: ``"single"`` (``index`` of F), ``"tchebycheff"`` (``weights``, ``utopia``, ``nadir``,
     ``rho``, ``normalised``), ``"feasibility"`` (squared scaled distance to ``anchor``: used by
     preconditioning to project a random trajectory onto the constraints).
+
+    ``caps`` (constrained COP, a deviation from the paper): ``(U_SIS cap, F_E2LOG cap)``; a point
+    is feasible only if U_SIS(F) < U_SIS cap and F_E2LOG < F_E2LOG cap, where U_SIS is the
+    Tchebycheff utility with weights :data:`CAP_WEIGHTS`, ρ = :data:`CAP_RHO` and this goal's
+    utopia, nadir and ``normalised``. Both are evaluated from F, their gradients from dF.
     """
 
     kind: str
@@ -65,6 +76,46 @@ class Goal:
     rho: float = 1e-4
     normalised: bool = False
     anchor: tuple[float, ...] | None = None
+    caps: tuple[float, float] | None = None
+
+    def u_sis(self, F: np.ndarray) -> float:
+        """U_SIS of F with this goal's utopia and nadir (the capped measure)."""
+        return tch.tchebycheff(F, self.utopia, self.nadir, CAP_WEIGHTS, CAP_RHO, self.normalised)
+
+    def cap_excess(self, F: np.ndarray) -> np.ndarray:
+        """(3,) relative excess over the caps, <= 0 where met: the two max-terms of U_SIS (each plus
+        the ρ-sum) over the U_SIS cap, then F_E2LOG over its cap; each divided by |cap|."""
+        F = np.asarray(F, float)
+        cu, ce = self.caps
+        O = np.asarray(self.utopia)
+        lam = tch.scales(CAP_WEIGHTS, self.utopia, self.nadir)
+        aug = CAP_RHO * tch.augmentation(self.utopia, self.nadir, self.normalised)
+        d = np.abs(F - O)
+        ru = (lam[:2] * d[:2] + aug @ d - cu) / max(abs(cu), 1e-12)
+        re = (F[2] - ce) / max(abs(ce), 1e-12)
+        return np.array([ru[0], ru[1], re])
+
+    def cap_jacobian(self, F: np.ndarray, dF: np.ndarray) -> np.ndarray:
+        """(3, n) gradient of :meth:`cap_excess` from dF/dx (3, n)."""
+        cu, ce = self.caps
+        O = np.asarray(self.utopia)
+        lam = tch.scales(CAP_WEIGHTS, self.utopia, self.nadir)
+        aug = CAP_RHO * tch.augmentation(self.utopia, self.nadir, self.normalised)
+        dd = np.sign(np.asarray(F, float) - O)[:, None] * dF  # d|F - O|/dx
+        common = aug @ dd
+        return np.vstack(
+            [
+                (lam[0] * dd[0] + common) / max(abs(cu), 1e-12),
+                (lam[1] * dd[1] + common) / max(abs(cu), 1e-12),
+                dF[2] / max(abs(ce), 1e-12),
+            ]
+        )
+
+    def caps_met(self, F: np.ndarray) -> bool:
+        """Both caps strictly met (always True without caps)."""
+        if self.caps is None:
+            return True
+        return bool(self.u_sis(F) < self.caps[0] and float(F[2]) < self.caps[1])
 
     def value(self, F: np.ndarray, x: np.ndarray | None = None) -> float:
         """U at objective values F (and scaled variables x for the feasibility goal)."""
@@ -186,6 +237,9 @@ class _Evaluator:
         # feasible: rotor KS <= 0 and the end within tolerance; both up to the solver's constraint
         # tolerance (1e-6 on the KS value, 0.1 % of end_tolerance_m), documented in the README
         feasible = bool(finite and g[0] <= 1e-6 and end <= tol * (1 + 1e-3))
+        if finite and self.goal.caps is not None:  # constrained COP: strictly below both caps
+            violation = max(violation, float(np.max(self.goal.cap_excess(F))))
+            feasible = feasible and self.goal.caps_met(F)
         for k, v in zip(self.rows, (U, *F, g[0], end), strict=False):
             self.rows[k].append(float(v))
         self.rows["feasible"].append(feasible)
@@ -309,6 +363,20 @@ def optimize(
     opt.set_upper_bounds(upper)
     opt.set_min_objective(objective)
     opt.add_inequality_mconstraint(constraints, np.full(2, 1e-7))
+    if goal.caps is not None:
+
+        def cap_constraints(result, xe, grad):
+            x = xe[:n]
+            if grad.size:
+                F, _, dF, _, _ = ev.gradients(x)
+                grad[:] = 0.0
+                grad[:, :n] = goal.cap_jacobian(F, dF)
+            else:
+                F, _ = ev.values(x)
+            c = goal.cap_excess(F) + CAP_BACKOFF
+            result[:] = np.where(np.isfinite(c), c, 1e30)
+
+        opt.add_inequality_mconstraint(cap_constraints, np.full(3, 1e-8))
     opt.set_maxeval(max_evals)
     opt.set_maxtime(max_time_s)
     opt.set_xtol_rel(xtol_rel)

@@ -8,8 +8,12 @@ r"""The COP planning pipeline (paper Sec. III-C, Fig. 1; brief Sec. 7).
    :math:`F_i^N = \max_j F_i(a_j^O)`.
 3. **SIS**: Tchebycheff with w = (1/2, 1/2, 0), ρ = 1e-4, from a_INIT.
 4. **COP**: w = (1/3, 1/3, 1/3), ρ = 1e-4, from a_INIT.
-5. **Posterior filter**: a_COP is accepted only if U_SIS(a_COP) < U_SIS(a_INIT) and
-   F_E2LOG(a_COP) < F_E2LOG(a_INIT).
+5. **Posterior filter**: a_COP is accepted only if it improves on a_INIT in both measures by at
+   least δ = ``planning.filter_min_improvement`` (default 1 %):
+   U_SIS(a_COP) < (1 − δ) U_SIS(a_INIT) and F_E2LOG(a_COP) < F_E2LOG(a_INIT) − δ |F_E2LOG(a_INIT)|
+   (the paper: δ = 0). With ``planning.cop_mode = "constrained"`` (a deviation) the two conditions
+   are constraints of the COP run itself (:attr:`cop_app.optimize.Goal.caps`), so the run's
+   optimum is a point better than INIT on both, or its status says that none was found.
 
 Any further (w, ρ) Pareto point reuses the utopia and nadir and is warm-started from the computed
 point whose weights are nearest. Independent stages (step 2) run through an executor passed in
@@ -118,6 +122,27 @@ class PlanResult:
     def u_sis(self, F) -> float:
         """U_SIS of objective values F (the posterior filter's measure)."""
         return tch.tchebycheff(F, self.utopia, self.nadir, SIS_WEIGHTS, 1e-4, self.preset.planning.rho_normalised)
+
+
+def improvement_caps(init_F, utopia, nadir, normalised: bool, delta: float) -> tuple[float, float]:
+    """(U_SIS cap, F_E2LOG cap) a point must stay strictly below to improve on INIT by δ in both:
+    ((1 − δ) U_SIS(INIT), F_E2LOG(INIT) − δ |F_E2LOG(INIT)|)."""
+    u0 = tch.tchebycheff(init_F, utopia, nadir, SIS_WEIGHTS, 1e-4, normalised)
+    e0 = float(init_F[2])
+    return (1.0 - delta) * u0, e0 - delta * abs(e0)
+
+
+def improves_on_init(result: PlanResult, F) -> bool:
+    """F lowers both U_SIS and F_E2LOG below INIT's by ``planning.filter_min_improvement``."""
+    init = result.stages["init"]
+    cu, ce = improvement_caps(
+        init.F,
+        result.utopia,
+        result.nadir,
+        result.preset.planning.rho_normalised,
+        result.preset.planning.filter_min_improvement,
+    )
+    return bool(np.all(np.isfinite(F)) and result.u_sis(F) < cu and float(F[2]) < ce)
 
 
 def problem_for(preset: Preset, target=None) -> Preset:
@@ -254,6 +279,12 @@ def plan(
     rho = problem.planning.rho
     for name, weights in (("sis", SIS_WEIGHTS), ("cop", COP_WEIGHTS)):
         if name in stages and name not in done:
+            caps = None
+            if name == "cop" and problem.planning.cop_mode == "constrained":
+                cu, ce = improvement_caps(
+                    init.F, utopia, nadir, problem.planning.rho_normalised, problem.planning.filter_min_improvement
+                )
+                caps = (float(cu), float(ce))
             goal = Goal(
                 "tchebycheff",
                 weights=weights,
@@ -261,6 +292,7 @@ def plan(
                 nadir=tuple(nadir),
                 rho=rho,
                 normalised=problem.planning.rho_normalised,
+                caps=caps,
             )
             finish(run_stage(pd, name, goal, z_init, limits, progress, cancel))
 
@@ -290,19 +322,29 @@ def plan(
 def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
     """The paper's posterior preference on a COP run's cost history (Sec. III-C).
 
-    Among the run's feasible iterates, keep those with U_SIS < U_SIS(a_INIT) and
-    F_E2LOG < F_E2LOG(a_INIT); a_COP is the one of them with the lowest COP utility. If none
-    qualifies, the run's optimum is kept and marked rejected (``accepted = False``).
+    Among the run's feasible iterates, keep those that improve on a_INIT by δ =
+    ``planning.filter_min_improvement`` in both measures (:func:`improves_on_init`); a_COP is the
+    one of them with the lowest COP utility. If none qualifies, the run's optimum is kept and marked
+    rejected (``accepted = False``). In ``constrained`` mode the run's feasible iterates meet the
+    two conditions already, so the filter returns the run's optimum (or rejects an infeasible run).
     """
     init, h = result.stages["init"], stage.result.history
+    planning = result.preset.planning
+    cu, ce = improvement_caps(
+        init.F, result.utopia, result.nadir, planning.rho_normalised, planning.filter_min_improvement
+    )
     F_hist = np.column_stack([h["F_Pi"], h["F_Theta"], h["F_E2LOG"]])
     u_sis = np.array([result.u_sis(F) for F in F_hist])
-    ok = h["feasible"].astype(bool) & (u_sis < result.u_sis(init.F)) & (F_hist[:, 2] < init.F[2])
+    ok = h["feasible"].astype(bool) & (u_sis < cu) & (F_hist[:, 2] < ce)
     res = stage.result
     if not ok.any() or not res.ok:
-        res = dataclasses.replace(
-            res, message="posterior filter: no iterate improves both U_SIS and F_E2LOG on INIT; " + res.message
+        why = (
+            f"no iterate improves both U_SIS and F_E2LOG on INIT by {planning.filter_min_improvement:.3g} "
+            f"(U_SIS < {cu:.6g}, F_E2LOG < {ce:.6g})"
         )
+        if planning.cop_mode == "constrained":
+            why = "constrained COP found no feasible point: " + why
+        res = dataclasses.replace(res, message=f"posterior filter: {why}; " + res.message)
         return dataclasses.replace(stage, result=res, accepted=False)
     k = int(np.flatnonzero(ok)[np.argmin(h["U"][ok])])
     flight = get_flight(result.preset)
@@ -394,8 +436,7 @@ def pareto_point(
     limits = _limits(problem, None)
     limits["max_evals"] = problem.planning.point_max_evals if max_evals is None else max_evals
     stage = run_stage(problem.to_dict(), "point", goal, z0, limits, progress, cancel)
-    init = result.stages["init"]
-    stage.accepted = bool(stage.result.ok and result.u_sis(stage.F) < result.u_sis(init.F) and stage.F[2] < init.F[2])
+    stage.accepted = bool(stage.result.ok and improves_on_init(result, stage.F))
     if store is not None:
         stage.point_id = store.add_point(result.problem_key, stage.to_payload())
     return stage

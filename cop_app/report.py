@@ -4,20 +4,35 @@ Statistics pool every flight (EKF run) of every finished target per trajectory k
 plots do; NaN (a diverged flight, a failed EKF run) is counted and left out. Medians and quartiles are
 ``numpy.median`` / ``numpy.percentile`` (linear interpolation).
 
-Findings (brief Sec. 8), each decided by a rule fixed here, never tuned to agree:
+**COP: accepted only.** The kind ``cop`` pools the targets whose a_COP the posterior filter accepted
+(:attr:`cop_app.campaign.CampaignEntry.cop_accepted`). The rejected a_COP are the kind
+:data:`COP_REJECTED` ("COP (rejected)"), reported beside with their count and drawn as hollow boxes;
+they take no part in the findings.
 
-* **F1** SIS and E2LOG conflict. Each run starts at a_INIT; counted per target: the SIS run's result
-  has a larger F_E2LOG than INIT, and the E2LOG run's result a larger U_SIS than INIT (the other cost
-  rose). Reproduced if both hold for more than half the targets. Also reported: the cross comparison
-  (F_E2LOG at the SIS point vs at the E2LOG point, U_SIS at the E2LOG point vs at the SIS point) and the
-  last value of Fig. 3's mean normalised curves.
-* **F2** median tracking error SIS < COP < E2LOG, at every perturbation level.
-* **F3** median final relative std E2LOG < COP < SIS < INIT, for kf and for km.
-* **F4** COP lowers both U_SIS and F_E2LOG below INIT: the posterior filter's verdict; reproduced if
-  a_COP was accepted for more than half the targets.
-* **F5** differences between kinds shrink with the perturbation: the relative spread of the four
-  kinds' medians :math:`s(\sigma) = (\max_k m_k - \min_k m_k) / \operatorname{mean}_k m_k` is smaller
-  at the largest level than at the smallest.
+**Uncertainty.** Every finding is a set of *claims* "measure > threshold". Each measure gets a
+:data:`CONFIDENCE` = 95 % percentile bootstrap interval over targets (``scipy.stats.bootstrap``,
+:data:`N_RESAMPLES` resamples of the targets with replacement, seed :data:`BOOTSTRAP_SEED`; a resampled
+target brings all its flights and EKF runs). A claim **holds** if the interval lies above the threshold,
+**fails** if it lies at or below it, and is **inconclusive** if it contains the threshold (or is
+undefined because some resamples hold no data of a kind, e.g. no accepted COP). A finding is
+*reproduced* if all its claims hold, *not reproduced* if any fails, *not measurable* if a measure has
+no value on the whole campaign, and *inconclusive* otherwise.
+
+Findings (brief Sec. 8) and their claims:
+
+* **F1** SIS and E2LOG conflict. Claims: the fraction of targets whose SIS run ended with a larger
+  F_E2LOG than INIT's, and the fraction whose E2LOG run ended with a larger U_SIS than INIT's, are
+  each > 1/2. Also reported: the cross comparison and the last value of Fig. 3's mean curves.
+* **F2** median tracking error SIS < COP < E2LOG at every perturbation level. Claims per level:
+  m_COP − m_SIS > 0 and m_E2LOG − m_COP > 0 (m: pooled median, m).
+* **F3** median final relative std E2LOG < COP < SIS < INIT for kf and km. Claims per parameter and
+  adjacent pair (a < b): m_b / m_a − 1 > :data:`F3_REL_TOL` = 5 %: a difference smaller than 5 % of
+  the lower median (kf's std barely depends on the trajectory) does not count as an ordering.
+* **F4** COP lowers both U_SIS and F_E2LOG below INIT. Claim: the fraction of targets whose a_COP was
+  accepted (by at least ``planning.filter_min_improvement`` in both) is > 1/2.
+* **F5** differences between kinds shrink with the perturbation. Claim: s(σ_min) − s(σ_max) > 0 with
+  the relative spread of the four kinds' medians :math:`s(\sigma) = (\max_k m_k - \min_k m_k) /
+  \operatorname{mean}_k m_k` at the smallest and the largest level > 0.
 
 U_SIS is :func:`cop_app.campaign.u_sis` (w = (1/2, 1/2, 0), ρ = 1e-4, the target's utopia and nadir);
 the U_SIS history of a run is that function applied to each evaluation's (F_Π, F_Θ, F_E2LOG).
@@ -27,12 +42,14 @@ from __future__ import annotations
 
 import html
 import math
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 import plotly.graph_objects as go
+from scipy import stats as sps
 
 from cop_app import plots
 
@@ -41,11 +58,18 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CLAIMS",
+    "COP_REJECTED",
+    "Claim",
     "Finding",
+    "bootstrap_interval",
     "build_report",
+    "combine_outcomes",
     "convergence_histories",
+    "decide",
     "findings",
+    "kind_label",
     "pareto_points",
+    "per_target_rows",
     "pooled_estimation",
     "pooled_tracking",
     "statistics",
@@ -53,6 +77,18 @@ __all__ = [
 ]
 
 PAPER_KINDS: tuple[str, ...] = ("init", "sis", "e2log", "cop")
+
+COP_REJECTED = "cop_rejected"
+"""Pseudo-kind of the a_COP the posterior filter rejected (evaluated, reported beside COP)."""
+
+CONFIDENCE = 0.95
+"""Confidence level of the bootstrap intervals."""
+N_RESAMPLES = 2000
+"""Bootstrap resamples of the targets."""
+BOOTSTRAP_SEED = 0
+"""Seed of the bootstrap's resampling (the intervals are reproducible)."""
+F3_REL_TOL = 0.05
+"""F3: relative difference of two medians below which they count as not ordered."""
 
 CLAIMS: dict[str, str] = {
     "F1": "SIS and E2LOG conflict: optimising one worsens the other",
@@ -62,6 +98,52 @@ CLAIMS: dict[str, str] = {
     "F5": "differences between kinds shrink from the smallest to the largest perturbation",
 }
 """The paper's findings (brief Sec. 8), as checked."""
+
+RULES: dict[str, str] = {
+    "F1": "both fractions of targets (SIS raised F_E2LOG above INIT; E2LOG raised U_SIS above INIT) > 1/2",
+    "F2": "at every level, median COP − median SIS > 0 and median E2LOG − median COP > 0 (accepted COP only)",
+    "F3": f"for kf and km and each adjacent pair a < b of E2LOG < COP < SIS < INIT, median_b / median_a − 1 > "
+    f"{F3_REL_TOL:g} (accepted COP only)",
+    "F4": "fraction of targets with a_COP accepted by the posterior filter > 1/2",
+    "F5": "s(smallest level) − s(largest level) > 0, s = (max − min)/mean of the INIT, SIS, E2LOG, COP medians",
+}
+"""Verdict rule of each finding; each claim is decided by its bootstrap interval (module docstring)."""
+
+VERDICT_RULE = (
+    f"each claim 'measure > threshold' holds if its {CONFIDENCE:.0%} bootstrap interval over targets lies above "
+    "the threshold, fails if at or below it, inconclusive otherwise; a finding is reproduced if all its claims "
+    "hold, not reproduced if any fails"
+)
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim "measure > threshold" of a finding, with its bootstrap interval."""
+
+    name: str
+    estimate: float
+    """The measure on all targets."""
+    low: float
+    high: float
+    """Bounds of the bootstrap interval (NaN: undefined)."""
+    threshold: float
+    outcome: str
+    """``"holds"``, ``"fails"``, ``"inconclusive"`` or ``"not measurable"``."""
+    undefined_fraction: float = 0.0
+    """Fraction of bootstrap resamples in which the measure had no value."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def describe(self, fmt: Callable[[float], str] = lambda v: f"{v:.3g}") -> str:
+        if self.outcome == "not measurable":
+            return f"{self.name}: not measurable"
+        ci = (
+            f"[{fmt(self.low)}, {fmt(self.high)}]"
+            if math.isfinite(self.low) and math.isfinite(self.high)
+            else f"undefined ({self.undefined_fraction:.0%} of resamples without data)"
+        )
+        return f"{self.name} = {fmt(self.estimate)}, {CONFIDENCE:.0%} CI {ci} vs {fmt(self.threshold)}: {self.outcome}"
 
 
 @dataclass(frozen=True)
@@ -74,31 +156,67 @@ class Finding:
     statement: str
     """One line with the measured numbers."""
     numbers: dict = field(default_factory=dict)
+    verdict: str = ""
+    """``"reproduced"``, ``"not reproduced"``, ``"inconclusive"`` or ``"not measurable"``."""
+    rule: str = ""
+    """The verdict rule (:data:`RULES`)."""
+    claims: tuple[Claim, ...] = ()
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["claims"] = [c.to_dict() for c in self.claims]
+        return d
+
+
+def kind_label(kind: str) -> str:
+    """Display label of a kind, with "COP (rejected)" for :data:`COP_REJECTED`."""
+    return "COP (rejected)" if kind == COP_REJECTED else plots.kind_label(kind)
 
 
 # --------------------------------------------------------------------------------------------------
 # pooled data
 # --------------------------------------------------------------------------------------------------
+def _source(e: CampaignEntry, kind: str) -> str | None:
+    """The evaluated kind of ``e`` that contributes to ``kind`` (None: this target contributes nothing)."""
+    if kind == "cop":
+        return "cop" if "cop" in e.evaluations and e.cop_accepted else None
+    if kind == COP_REJECTED:
+        return "cop" if "cop" in e.evaluations and not e.cop_accepted else None
+    return kind if kind in e.evaluations else None
+
+
 def _kinds(entries: Sequence[CampaignEntry]) -> list[str]:
-    return plots.sort_kinds([k for e in entries for k in e.evaluations])
+    kinds = plots.sort_kinds([k for e in entries for k in e.evaluations])
+    if any(_source(e, COP_REJECTED) for e in entries):
+        kinds.insert(kinds.index("cop") + 1, COP_REJECTED)
+    return kinds
 
 
 def _levels(entries: Sequence[CampaignEntry]) -> list[float]:
     return sorted({lv for e in entries for lv in e.levels})
 
 
+def _target_tracking(e: CampaignEntry, kind: str, level: float) -> np.ndarray | None:
+    src = _source(e, kind)
+    return None if src is None else e.tracking_errors(src, level)
+
+
+def _target_estimation(e: CampaignEntry, kind: str) -> np.ndarray | None:
+    src = _source(e, kind)
+    return None if src is None else e.estimation_std(src)
+
+
 def pooled_tracking(entries: Sequence[CampaignEntry], kind: str, level: float) -> np.ndarray:
-    """All flights' errors [m] of ``kind`` at ``level`` over the targets (NaN: diverged)."""
-    parts = [e.tracking_errors(kind, level) for e in entries if kind in e.evaluations]
+    """All flights' errors [m] of ``kind`` at ``level`` over the targets (NaN: diverged); ``"cop"``:
+    accepted a_COP only, :data:`COP_REJECTED`: the rejected ones."""
+    parts = [x for e in entries if (x := _target_tracking(e, kind, level)) is not None]
     return np.concatenate(parts) if parts else np.zeros(0)
 
 
 def pooled_estimation(entries: Sequence[CampaignEntry], kind: str) -> np.ndarray:
-    """(runs over targets, 2) final relative std of (kf, km) of ``kind`` (NaN rows: failed runs)."""
-    parts = [e.estimation_std(kind) for e in entries if kind in e.evaluations]
+    """(runs over targets, 2) final relative std of (kf, km) of ``kind`` (NaN rows: failed runs);
+    ``"cop"``: accepted a_COP only, :data:`COP_REJECTED`: the rejected ones."""
+    parts = [x for e in entries if (x := _target_estimation(e, kind)) is not None]
     return np.concatenate(parts) if parts else np.zeros((0, 2))
 
 
@@ -120,11 +238,13 @@ def _quartiles(x) -> dict:
 
 def statistics(entries: Sequence[CampaignEntry]) -> dict:
     """Pooled statistics: ``tracking[kind][level]`` and ``estimation[kind]["kf"|"km"]``, each with
-    median, q25, q75, iqr, n (finite values) and nan (diverged / failed)."""
+    median, q25, q75, iqr, n (finite values) and nan (diverged / failed); ``targets[kind]``: how many
+    targets contribute (``cop``: accepted a_COP, :data:`COP_REJECTED`: rejected)."""
     kinds, levels = _kinds(entries), _levels(entries)
     return {
         "kinds": kinds,
         "levels": levels,
+        "targets": {k: sum(_source(e, k) is not None for e in entries) for k in kinds},
         "tracking": {k: {f"{lv:g}": _quartiles(pooled_tracking(entries, k, lv)) for lv in levels} for k in kinds},
         "estimation": {
             k: {p: _quartiles(pooled_estimation(entries, k)[:, j]) for j, p in enumerate(("kf", "km"))} for k in kinds
@@ -158,7 +278,8 @@ def convergence_histories(entries: Sequence[CampaignEntry]) -> dict[str, list[di
 
 def pareto_points(entries: Sequence[CampaignEntry]) -> list[dict]:
     """Every stage of every target in normalised objectives :math:`(F - F^O) / |F^N - F^O|`
-    (utopia at 0, nadir at 1), for :func:`cop_app.plots.pareto_figure`."""
+    (utopia at 0, nadir at 1), for :func:`cop_app.plots.pareto_figure`; a rejected a_COP is the kind
+    "COP (rejected)"."""
     from cop_app import tchebycheff as tch
 
     pts = []
@@ -166,8 +287,90 @@ def pareto_points(entries: Sequence[CampaignEntry]) -> list[dict]:
         span = tch.objective_ranges(e.utopia, e.nadir)
         for kind in plots.sort_kinds(list(e.stages)):
             F = (np.asarray(e.stages[kind].F, float) - e.utopia) / span
-            pts.append({"label": f"target {e.index} {plots.kind_label(kind)}", "kind": kind, "F": F})
+            shown = kind_label(COP_REJECTED) if kind == "cop" and not e.cop_accepted else kind
+            pts.append({"label": f"target {e.index} {kind_label(kind)}", "kind": shown, "F": F})
     return pts
+
+
+# --------------------------------------------------------------------------------------------------
+# bootstrap and verdicts
+# --------------------------------------------------------------------------------------------------
+def bootstrap_interval(
+    n: int,
+    statistic: Callable[[np.ndarray], float],
+    *,
+    confidence: float = CONFIDENCE,
+    n_resamples: int = N_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float, float]:
+    """Percentile bootstrap interval of ``statistic(indices)`` over ``n`` units (targets).
+
+    ``statistic`` receives an integer array of ``n`` unit indices drawn with replacement and returns
+    a float (NaN where undefined). Returns ``(low, high, undefined_fraction)``; the bounds are NaN if
+    ``n < 2`` or the statistic was undefined in any resample (``scipy.stats.bootstrap``,
+    ``method="percentile"``).
+    """
+    if n < 2:
+        return math.nan, math.nan, 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a degenerate distribution (all resamples equal) is fine here
+        res = sps.bootstrap(
+            (np.arange(n),),
+            lambda idx: float(statistic(np.asarray(idx, dtype=int))),
+            vectorized=False,
+            method="percentile",
+            confidence_level=confidence,
+            n_resamples=n_resamples,
+            random_state=seed,
+        )
+    dist = np.asarray(res.bootstrap_distribution, float)
+    undefined = float(np.mean(~np.isfinite(dist))) if dist.size else 1.0
+    if undefined > 0:
+        return math.nan, math.nan, undefined
+    return float(res.confidence_interval.low), float(res.confidence_interval.high), 0.0
+
+
+def decide(estimate: float, low: float, high: float, threshold: float) -> str:
+    """Outcome of the claim "measure > threshold" from its estimate and interval (module docstring)."""
+    if not math.isfinite(estimate):
+        return "not measurable"
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return "inconclusive"
+    if low > threshold:
+        return "holds"
+    if high <= threshold:
+        return "fails"
+    return "inconclusive"
+
+
+def combine_outcomes(outcomes: Sequence[str]) -> str:
+    """Verdict of a finding from its claims' outcomes: any fails -> not reproduced; else any not
+    measurable -> not measurable; else any inconclusive -> inconclusive; else reproduced."""
+    if not outcomes:
+        return "not measurable"
+    if "fails" in outcomes:
+        return "not reproduced"
+    if "not measurable" in outcomes:
+        return "not measurable"
+    if "inconclusive" in outcomes:
+        return "inconclusive"
+    return "reproduced"
+
+
+def _claim(name: str, n: int, statistic: Callable[[np.ndarray], float], threshold: float) -> Claim:
+    estimate = float(statistic(np.arange(n))) if n else math.nan
+    low, high, undefined = bootstrap_interval(n, statistic) if math.isfinite(estimate) else (math.nan, math.nan, 1.0)
+    return Claim(name, estimate, low, high, float(threshold), decide(estimate, low, high, threshold), undefined)
+
+
+def _median_of(parts: Sequence[np.ndarray | None], idx: np.ndarray) -> float:
+    """Median of the finite values of the parts picked by idx (None parts contribute nothing)."""
+    chosen = [parts[i] for i in idx if parts[i] is not None]
+    if not chosen:
+        return math.nan
+    x = np.concatenate([np.asarray(c, float).ravel() for c in chosen])
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else math.nan
 
 
 # --------------------------------------------------------------------------------------------------
@@ -177,139 +380,196 @@ def _fmt(x: float, unit: str = "", scale: float = 1.0, digits: int = 3) -> str:
     return "n/a" if not math.isfinite(x) else f"{x * scale:.{digits}g}{unit}"
 
 
-def _strict_order(values: Sequence[float]) -> bool:
-    v = list(values)
-    return all(math.isfinite(a) for a in v) and all(a < b for a, b in zip(v, v[1:], strict=False))
-
-
 def _last(x: np.ndarray) -> float:
     return float(x[-1]) if x.size else math.nan
+
+
+def _finding(fid: str, statement: str, numbers: dict, claims: Sequence[Claim]) -> Finding:
+    verdict = combine_outcomes([c.outcome for c in claims])
+    return Finding(
+        fid,
+        CLAIMS[fid],
+        verdict == "reproduced",
+        statement,
+        numbers,
+        verdict=verdict,
+        rule=RULES[fid],
+        claims=tuple(claims),
+    )
 
 
 def _f1(entries) -> Finding:
     n = len(entries)
     usable = [e for e in entries if all(k in e.stages for k in ("init", "sis", "e2log"))]
+    m = len(usable)
     F = {k: np.array([e.stages[k].F for e in usable]).reshape(-1, 3) for k in ("init", "sis", "e2log")}
     U = {k: np.array([e.u_sis(f) for e, f in zip(usable, F[k], strict=True)]) for k in F}
-    sis_raises_e2log = int(np.sum(F["sis"][:, 2] > F["init"][:, 2]))
-    e2log_raises_usis = int(np.sum(U["e2log"] > U["init"]))
+    a = F["sis"][:, 2] > F["init"][:, 2]
+    b = U["e2log"] > U["init"]
     cross_e2log = int(np.sum(F["sis"][:, 2] > F["e2log"][:, 2]))
     cross_usis = int(np.sum(U["e2log"] > U["sis"]))
     hist = convergence_histories(usable)
     end_sis_run = plots.convergence_statistics(hist["sis"], "e2log")[0]
     end_e2log_run = plots.convergence_statistics(hist["e2log"], "sis")[0]
-    m = len(usable)
-    reproduced = m > 0 and sis_raises_e2log > m / 2 and e2log_raises_usis > m / 2
+    claims = [
+        _claim("fraction SIS raised F_E2LOG", m, lambda i: float(np.mean(a[i])), 0.5),
+        _claim("fraction E2LOG raised U_SIS", m, lambda i: float(np.mean(b[i])), 0.5),
+    ]
     statement = (
-        f"SIS run raised F_E2LOG above INIT for {sis_raises_e2log}/{m} targets, E2LOG run raised U_SIS above "
-        f"INIT for {e2log_raises_usis}/{m}; F_E2LOG(SIS) > F_E2LOG(E2LOG) for {cross_e2log}/{m}, "
+        f"SIS run raised F_E2LOG above INIT for {int(a.sum())}/{m} targets, E2LOG run raised U_SIS above "
+        f"INIT for {int(b.sum())}/{m}; F_E2LOG(SIS) > F_E2LOG(E2LOG) for {cross_e2log}/{m}, "
         f"U_SIS(E2LOG) > U_SIS(SIS) for {cross_usis}/{m}; Fig. 3 last mean: λ_min(0)/λ_min = "
-        f"{_fmt(_last(end_sis_run))} in SIS runs, U_SIS/U_SIS(0) = {_fmt(_last(end_e2log_run))} in E2LOG runs"
+        f"{_fmt(_last(end_sis_run))} in SIS runs, U_SIS/U_SIS(0) = {_fmt(_last(end_e2log_run))} in E2LOG runs; "
+        + "; ".join(c.describe() for c in claims)
     )
     if m < n:
         statement += f" ({n - m} targets without all stages left out)"
-    return Finding(
-        "F1",
-        CLAIMS["F1"],
-        bool(reproduced),
-        statement,
-        {
-            "targets": m,
-            "sis_raises_e2log": sis_raises_e2log,
-            "e2log_raises_u_sis": e2log_raises_usis,
-            "e2log_worse_at_sis_than_at_e2log": cross_e2log,
-            "u_sis_worse_at_e2log_than_at_sis": cross_usis,
-            "fig3_last_inverse_e2log_in_sis_runs": _last(end_sis_run),
-            "fig3_last_u_sis_in_e2log_runs": _last(end_e2log_run),
-        },
-    )
-
-
-def _f2(entries, stats) -> Finding:
-    order = ("sis", "cop", "e2log")
-    parts, holds, numbers = [], [], {}
-    for lv in stats["levels"]:
-        key = f"{lv:g}"
-        med = {k: stats["tracking"].get(k, {}).get(key, {"median": math.nan})["median"] for k in (*order, "init")}
-        ok = _strict_order([med[k] for k in order])
-        holds.append(ok)
-        numbers[key] = med
-        parts.append(
-            f"±{lv * 100:g} %: SIS {_fmt(med['sis'], ' mm', 1e3)}, COP {_fmt(med['cop'], ' mm', 1e3)}, "
-            f"E2LOG {_fmt(med['e2log'], ' mm', 1e3)} (INIT {_fmt(med['init'], ' mm', 1e3)}) "
-            f"{'holds' if ok else 'does not hold'}"
-        )
-    reproduced = bool(holds) and all(holds)
-    statement = "; ".join(parts) or "no tracking data"
-    left_out = _left_out(
-        {k: sum(v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in PAPER_KINDS},
-        {k: sum(v["n"] + v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in PAPER_KINDS},
-    )
-    if left_out:
-        statement += f"; diverged flights left out: {left_out}"
-    return Finding("F2", CLAIMS["F2"], reproduced, statement, numbers)
+    numbers = {
+        "targets": m,
+        "sis_raises_e2log": int(a.sum()),
+        "e2log_raises_u_sis": int(b.sum()),
+        "e2log_worse_at_sis_than_at_e2log": cross_e2log,
+        "u_sis_worse_at_e2log_than_at_sis": cross_usis,
+        "fig3_last_inverse_e2log_in_sis_runs": _last(end_sis_run),
+        "fig3_last_u_sis_in_e2log_runs": _last(end_e2log_run),
+    }
+    return _finding("F1", statement, numbers, claims)
 
 
 def _left_out(bad: dict[str, int], total: dict[str, int]) -> str:
     """``"SIS 34/200, COP 2/200"`` for the kinds with NaN values (diverged flights, failed EKF runs)."""
-    return ", ".join(f"{plots.kind_label(k)} {bad[k]}/{total[k]}" for k in PAPER_KINDS if bad.get(k))
+    return ", ".join(f"{kind_label(k)} {bad[k]}/{total[k]}" for k in (*PAPER_KINDS, COP_REJECTED) if bad.get(k))
+
+
+def _cop_counts(stats) -> str:
+    t = stats.get("targets", {})
+    return f"COP accepted for {t.get('cop', 0)} targets, rejected for {t.get(COP_REJECTED, 0)}"
+
+
+def _f2(entries, stats) -> Finding:
+    n = len(entries)
+    mm = lambda v: _fmt(v, " mm", 1e3)  # noqa: E731
+    parts, claims, numbers = [], [], {}
+    for lv in stats["levels"]:
+        key = f"{lv:g}"
+        per = {k: [_target_tracking(e, k, lv) for e in entries] for k in ("sis", "cop", "e2log", "init", COP_REJECTED)}
+        med = {k: stats["tracking"].get(k, {}).get(key, {"median": math.nan})["median"] for k in per}
+        numbers[key] = med
+        c1 = _claim(
+            f"±{lv * 100:g} % COP − SIS", n, lambda i, p=per: _median_of(p["cop"], i) - _median_of(p["sis"], i), 0.0
+        )
+        c2 = _claim(
+            f"±{lv * 100:g} % E2LOG − COP",
+            n,
+            lambda i, p=per: _median_of(p["e2log"], i) - _median_of(p["cop"], i),
+            0.0,
+        )
+        claims += [c1, c2]
+        parts.append(
+            f"±{lv * 100:g} %: SIS {mm(med['sis'])}, COP {mm(med['cop'])}, E2LOG {mm(med['e2log'])} "
+            f"(INIT {mm(med['init'])}, COP rejected {mm(med[COP_REJECTED])}); "
+            + "; ".join(c.describe(mm) for c in (c1, c2))
+        )
+    statement = ("; ".join(parts) or "no tracking data") + f"; {_cop_counts(stats)}"
+    kinds = (*PAPER_KINDS, COP_REJECTED)
+    left_out = _left_out(
+        {k: sum(v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in kinds},
+        {k: sum(v["n"] + v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in kinds},
+    )
+    if left_out:
+        statement += f"; diverged flights left out: {left_out}"
+    return _finding("F2", statement, numbers, claims)
 
 
 def _f3(entries, stats) -> Finding:
+    n = len(entries)
     order = ("e2log", "cop", "sis", "init")
-    parts, holds, numbers = [], [], {}
-    for p in ("kf", "km"):
-        med = {k: stats["estimation"].get(k, {}).get(p, {"median": math.nan})["median"] for k in order}
-        ok = _strict_order([med[k] for k in order])
-        holds.append(ok)
+    parts, claims, numbers = [], [], {}
+    for j, p in enumerate(("kf", "km")):
+        per = {}
+        for k in (*order, COP_REJECTED):
+            per[k] = [None if (x := _target_estimation(e, k)) is None else x[:, j] for e in entries]
+        med = {k: stats["estimation"].get(k, {}).get(p, {"median": math.nan})["median"] for k in per}
         numbers[p] = med
+        pair_claims = []
+        for a, b in zip(order, order[1:], strict=False):
+            pair_claims.append(
+                _claim(
+                    f"{p} {kind_label(b)}/{kind_label(a)} − 1",
+                    n,
+                    lambda i, pa=per[a], pb=per[b]: _median_of(pb, i) / _median_of(pa, i) - 1.0,
+                    F3_REL_TOL,
+                )
+            )
+        claims += pair_claims
         parts.append(
             f"{p}: E2LOG {_fmt(med['e2log'])}, COP {_fmt(med['cop'])}, SIS {_fmt(med['sis'])}, "
-            f"INIT {_fmt(med['init'])} {'holds' if ok else 'does not hold'}"
+            f"INIT {_fmt(med['init'])} (COP rejected {_fmt(med[COP_REJECTED])}); "
+            + "; ".join(c.describe() for c in pair_claims)
         )
-    reproduced = bool(entries) and all(holds)
-    statement = "; ".join(parts)
+    statement = "; ".join(parts) + f"; {_cop_counts(stats)}"
     est = stats["estimation"]
+    kinds = [k for k in (*PAPER_KINDS, COP_REJECTED) if k in est]
     left_out = _left_out(
-        {k: est[k]["kf"]["nan"] for k in PAPER_KINDS if k in est},
-        {k: est[k]["kf"]["n"] + est[k]["kf"]["nan"] for k in PAPER_KINDS if k in est},
+        {k: est[k]["kf"]["nan"] for k in kinds}, {k: est[k]["kf"]["n"] + est[k]["kf"]["nan"] for k in kinds}
     )
     if left_out:
         statement += f"; diverged EKF runs left out: {left_out}"
-    return Finding("F3", CLAIMS["F3"], reproduced, statement, numbers)
+    return _finding("F3", statement, numbers, claims)
 
 
 def _f4(entries) -> Finding:
     usable = [e for e in entries if "cop" in e.stages and "init" in e.stages]
     m = len(usable)
-    accepted = sum(e.cop_accepted for e in usable)
+    acc = np.array([bool(e.cop_accepted) for e in usable], bool)
     lower_u = sum(e.u_sis(e.stages["cop"].F) < e.u_sis(e.stages["init"].F) for e in usable)
     lower_e = sum(float(e.stages["cop"].F[2]) < float(e.stages["init"].F[2]) for e in usable)
     ok = sum(e.stages["cop"].result.ok for e in usable)
-    reproduced = m > 0 and accepted > m / 2
+    rel = [_relative_changes(e) for e in usable]
+    du = np.array([r[0] for r, a in zip(rel, acc, strict=True) if a])
+    de = np.array([r[1] for r, a in zip(rel, acc, strict=True) if a])
+    dist = np.array([e.distance.get("cop", {}).get("scaled", math.nan) for e in usable], float)
+    claim = _claim("fraction accepted", m, lambda i: float(np.mean(acc[i])), 0.5)
     statement = (
-        f"a_COP accepted by the posterior filter for {accepted}/{m} targets "
-        f"({_fmt(accepted / m * 100 if m else math.nan, ' %')}); U_SIS(COP) < U_SIS(INIT) for {lower_u}/{m}, "
-        f"F_E2LOG(COP) < F_E2LOG(INIT) for {lower_e}/{m}, COP run feasible for {ok}/{m}"
+        f"a_COP accepted by the posterior filter for {int(acc.sum())}/{m} targets "
+        f"({_fmt(acc.mean() * 100 if m else math.nan, ' %')}); U_SIS(COP) < U_SIS(INIT) for {lower_u}/{m}, "
+        f"F_E2LOG(COP) < F_E2LOG(INIT) for {lower_e}/{m} (returned points, any margin), COP run feasible for "
+        f"{ok}/{m}; accepted: median change U_SIS {_fmt(_nanmedian(du) * 100, ' %')}, F_E2LOG "
+        f"{_fmt(_nanmedian(de) * 100, ' %')} of |INIT|; median scaled distance ‖x_COP − x_INIT‖ "
+        f"{_fmt(_nanmedian(dist))}; {claim.describe()}"
     )
-    return Finding(
-        "F4",
-        CLAIMS["F4"],
-        bool(reproduced),
-        statement,
-        {
-            "targets": m,
-            "accepted": int(accepted),
-            "u_sis_lower": int(lower_u),
-            "e2log_lower": int(lower_e),
-            "cop_feasible": int(ok),
-            "fraction_accepted": accepted / m if m else math.nan,
-        },
-    )
+    numbers = {
+        "targets": m,
+        "accepted": int(acc.sum()),
+        "u_sis_lower": int(lower_u),
+        "e2log_lower": int(lower_e),
+        "cop_feasible": int(ok),
+        "fraction_accepted": float(acc.mean()) if m else math.nan,
+        "median_u_sis_change_accepted": _nanmedian(du),
+        "median_e2log_change_accepted": _nanmedian(de),
+        "median_scaled_distance": _nanmedian(dist),
+    }
+    return _finding("F4", statement, numbers, [claim])
 
 
-def _spread(stats, level: float) -> float:
-    meds = [stats["tracking"].get(k, {}).get(f"{level:g}", {"median": math.nan})["median"] for k in PAPER_KINDS]
+def _nanmedian(x) -> float:
+    x = np.asarray(x, float).ravel()
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else math.nan
+
+
+def _relative_changes(e: CampaignEntry, kind: str = "cop") -> tuple[float, float]:
+    """(ΔU_SIS / U_SIS(INIT), ΔF_E2LOG / |F_E2LOG(INIT)|) of ``kind``'s point against INIT (negative: better)."""
+    if kind not in e.stages or "init" not in e.stages:
+        return math.nan, math.nan
+    F0, F = np.asarray(e.stages["init"].F, float), np.asarray(e.stages[kind].F, float)
+    u0, u = e.u_sis(F0), e.u_sis(F)
+    du = (u - u0) / abs(u0) if u0 else math.nan
+    de = (F[2] - F0[2]) / abs(F0[2]) if F0[2] else math.nan
+    return float(du), float(de)
+
+
+def _spread_of(meds: Sequence[float]) -> float:
     if not all(math.isfinite(v) for v in meds):
         return math.nan
     return float((max(meds) - min(meds)) / np.mean(meds))
@@ -318,25 +578,79 @@ def _spread(stats, level: float) -> float:
 def _f5(entries, stats) -> Finding:
     levels = [lv for lv in stats["levels"] if lv > 0]
     if len(levels) < 2:
-        return Finding("F5", CLAIMS["F5"], False, f"needs two perturbation levels > 0, evaluated: {levels}", {})
+        return Finding(
+            "F5",
+            CLAIMS["F5"],
+            False,
+            f"needs two perturbation levels > 0, evaluated: {levels}",
+            {},
+            verdict="not measurable",
+            rule=RULES["F5"],
+        )
+    n = len(entries)
     lo, hi = levels[0], levels[-1]
-    s_lo, s_hi = _spread(stats, lo), _spread(stats, hi)
-    ok = math.isfinite(s_lo) and math.isfinite(s_hi) and s_hi < s_lo
+    per = {lv: {k: [_target_tracking(e, k, lv) for e in entries] for k in PAPER_KINDS} for lv in (lo, hi)}
+
+    def spread(lv, idx):
+        return _spread_of([_median_of(per[lv][k], idx) for k in PAPER_KINDS])
+
+    s_lo, s_hi = spread(lo, np.arange(n)), spread(hi, np.arange(n))
+    claim = _claim("s(lo) − s(hi)", n, lambda i: spread(lo, i) - spread(hi, i), 0.0)
     statement = (
-        f"relative spread (max − min)/mean of the INIT, SIS, E2LOG, COP median errors: {_fmt(s_lo)} at "
-        f"±{lo * 100:g} %, {_fmt(s_hi)} at ±{hi * 100:g} % ({'shrinks' if ok else 'does not shrink'})"
+        f"relative spread (max − min)/mean of the INIT, SIS, E2LOG, COP (accepted) median errors: {_fmt(s_lo)} at "
+        f"±{lo * 100:g} %, {_fmt(s_hi)} at ±{hi * 100:g} %; {claim.describe()}"
     )
-    return Finding("F5", CLAIMS["F5"], bool(ok), statement, {f"{lo:g}": s_lo, f"{hi:g}": s_hi})
+    return _finding("F5", statement, {f"{lo:g}": s_lo, f"{hi:g}": s_hi}, [claim])
 
 
 def findings(entries: Sequence[CampaignEntry]) -> list[Finding]:
     """F1-F5 (module docstring) measured on the finished targets; never raises on missing data
-    (a finding that cannot be measured is not reproduced and says why)."""
+    (a finding that cannot be measured is "not measurable" and says why)."""
     entries = list(entries)
     if not entries:
-        return [Finding(k, c, False, "no finished targets") for k, c in CLAIMS.items()]
+        return [
+            Finding(k, c, False, "no finished targets", verdict="not measurable", rule=RULES[k])
+            for k, c in CLAIMS.items()
+        ]
     stats = statistics(entries)
     return [_f1(entries), _f2(entries, stats), _f3(entries, stats), _f4(entries), _f5(entries, stats)]
+
+
+def per_target_rows(entries: Sequence[CampaignEntry]) -> list[dict]:
+    """One row per target: INIT seed, COP verdict and message, COP's change against INIT, its distance
+    from a_INIT (:func:`cop_app.campaign.distance_from_init`), the F1 indicators, and per paper kind
+    (COP whether accepted or not) the median tracking error per level and the median final relative std."""
+    rows = []
+    for e in entries:
+        du, de = _relative_changes(e)
+        dist = e.distance.get("cop", {})
+        sis_e = e.u_sis(e.stages["init"].F) if "init" in e.stages else math.nan
+        row = {
+            "index": e.index,
+            "target": [float(v) for v in e.target[:3]],
+            "init_seed": e.init_seed,
+            "cop_accepted": bool(e.cop_accepted),
+            "cop_status": e.stages["cop"].result.status if "cop" in e.stages else None,
+            "cop_message": e.stages["cop"].result.message if "cop" in e.stages else "",
+            "cop_u_sis_change": du,
+            "cop_e2log_change": de,
+            "cop_scaled_distance": float(dist.get("scaled", math.nan)),
+            "cop_iterate": dist.get("iterate"),
+            "cop_evaluations": dist.get("evaluations"),
+            "u_sis_init": sis_e,
+            "sis_raised_e2log": bool("sis" in e.stages and e.stages["sis"].F[2] > e.stages["init"].F[2]),
+            "e2log_raised_u_sis": bool("e2log" in e.stages and e.u_sis(e.stages["e2log"].F) > sis_e),
+            "tracking_median_m": {
+                k: {f"{lv:g}": _nanmedian(e.tracking_errors(k, lv)) for lv in e.levels}
+                for k in PAPER_KINDS
+                if k in e.evaluations
+            },
+            "estimation_median_rel_std": {
+                k: [_nanmedian(e.estimation_std(k)[:, j]) for j in range(2)] for k in PAPER_KINDS if k in e.evaluations
+            },
+        }
+        rows.append(row)
+    return rows
 
 
 # --------------------------------------------------------------------------------------------------
@@ -351,6 +665,13 @@ def _table(header: Sequence[str], rows: Sequence[Sequence], cls: str = "") -> st
 
 def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
     p = result.preset
+    pl = p.planning
+    init_seeds = (
+        "per target: init_seed(targets seed, index) (recorded per target)"
+        if result.per_target_init
+        else f"{pl.seed} for every target"
+    )
+    precondition = getattr(pl, "precondition_method", None)
     return [
         ("preset", f"{p.name}: {p.description}"),
         (
@@ -361,7 +682,7 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
         ("target box", f"x, y, z ~ U({list(p.trajectory.target_low)}, {list(p.trajectory.target_high)}) m, yaw 0"),
         (
             "seeds",
-            f"targets {result.seed}, initial way-points {p.planning.seed}, perturbations "
+            f"targets {result.seed}, initial way-points {init_seeds}, perturbations "
             f"{p.evaluation.seed}, estimation {p.estimation.seed}",
         ),
         (
@@ -371,8 +692,10 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
         ),
         (
             "planning",
-            f"{p.planning.optimizer}, max_evals {p.planning.max_evals} (preconditioning "
-            f"{p.planning.precondition_max_evals}), ρ = {p.planning.rho:g}",
+            f"{pl.optimizer}, max_evals {pl.max_evals} (preconditioning {pl.precondition_max_evals}"
+            + (f", method {precondition}" if precondition else "")
+            + f"), ρ = {pl.rho:g}, COP mode {pl.cop_mode}, posterior filter: at least "
+            f"{pl.filter_min_improvement:.3g} relative improvement in U_SIS and F_E2LOG",
         ),
         (
             "tracking",
@@ -380,6 +703,10 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
             f"{p.evaluation.distribution}",
         ),
         ("estimation", f"{p.estimation.runs} EKF runs, initial guesses ±{p.estimation.initial_spread * 100:g} %"),
+        (
+            "intervals",
+            f"{CONFIDENCE:.0%} percentile bootstrap over targets, {N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}",
+        ),
         (
             "executor",
             f"Dask scheduler {result.scheduler}"
@@ -397,7 +724,8 @@ def _stat_tables(stats: dict) -> str:
             q = stats["tracking"][k][f"{lv:g}"]
             rows.append(
                 (
-                    plots.kind_label(k),
+                    kind_label(k),
+                    stats["targets"].get(k, 0),
                     f"±{lv * 100:g} %",
                     _fmt(q["median"], "", 1e3, 4),
                     _fmt(q["q25"], "", 1e3, 4),
@@ -407,13 +735,16 @@ def _stat_tables(stats: dict) -> str:
                     q["nan"],
                 )
             )
-    tracking = _table(["kind", "level", "median [mm]", "q25 [mm]", "q75 [mm]", "IQR [mm]", "flights", "diverged"], rows)
+    tracking = _table(
+        ["kind", "targets", "level", "median [mm]", "q25 [mm]", "q75 [mm]", "IQR [mm]", "flights", "diverged"], rows
+    )
     rows = []
     for k in stats["kinds"]:
         e = stats["estimation"][k]
         rows.append(
             (
-                plots.kind_label(k),
+                kind_label(k),
+                stats["targets"].get(k, 0),
                 _fmt(e["kf"]["median"]),
                 _fmt(e["kf"]["iqr"]),
                 _fmt(e["km"]["median"]),
@@ -422,72 +753,117 @@ def _stat_tables(stats: dict) -> str:
                 e["kf"]["nan"],
             )
         )
-    est = _table(["kind", "median σ(kf)/kf", "IQR", "median σ(km)/km", "IQR", "runs", "failed"], rows)
+    est = _table(["kind", "targets", "median σ(kf)/kf", "IQR", "median σ(km)/km", "IQR", "runs", "failed"], rows)
+    note = (
+        "<p>COP: the targets whose a_COP the posterior filter accepted; COP (rejected): the others, "
+        "evaluated but never part of COP's numbers or of the findings.</p>"
+    )
     return (
         "<h2>Tracking error (pooled over targets and flights)</h2>"
         + tracking
         + "<h2>Estimation: final relative standard deviation (pooled over targets and runs)</h2>"
         + est
+        + note
     )
 
 
+def _pct(x: float) -> str:
+    return "–" if not math.isfinite(x) else f"{x * 100:+.2f} %"
+
+
 def _target_table(result: CampaignResult) -> str:
+    entries = result.entries
+    levels = _levels(entries)
+    per = {r["index"]: r for r in per_target_rows(entries)}
     rows = []
-    for e in result.entries:
+    for e in entries:
+        r = per[e.index]
         st = e.stages
         u = [_fmt(e.u_sis(st[k].F), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
         f2 = [_fmt(float(st[k].F[2]), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+        tr = [
+            _fmt(r["tracking_median_m"].get(k, {}).get(f"{lv:g}", math.nan), "", 1e3, 3)
+            for lv in levels
+            for k in PAPER_KINDS
+        ]
+        km = [_fmt(r["estimation_median_rel_std"].get(k, [math.nan, math.nan])[1]) for k in PAPER_KINDS]
         statuses = " ".join(f"{k}: {s.result.status}" for k, s in st.items() if not s.result.ok)
         rows.append(
             (
                 e.index,
                 ", ".join(f"{v:.3f}" for v in e.target[:3]),
+                "–" if e.init_seed is None else e.init_seed,
                 statuses or "all feasible",
                 *u,
                 *f2,
                 "yes" if e.cop_accepted else "no",
+                _pct(r["cop_u_sis_change"]),
+                _pct(r["cop_e2log_change"]),
+                _fmt(r["cop_scaled_distance"], "", 1.0, 3),
+                f"{r['cop_iterate']}/{r['cop_evaluations']}" if r["cop_iterate"] is not None else "–",
+                "yes" if r["sis_raised_e2log"] else "no",
+                "yes" if r["e2log_raised_u_sis"] else "no",
+                *tr,
+                *km,
                 e.source,
                 f"{e.wall_time_s:.1f}",
             )
         )
+    width = 4 + 2 * len(PAPER_KINDS) + 7 + len(levels) * len(PAPER_KINDS) + len(PAPER_KINDS) + 2
     for f in result.failures:
-        rows.append(
-            (
-                f.index,
-                ", ".join(f"{v:.3f}" for v in f.target[:3]),
-                f"failed: {f.message}",
-                *["–"] * 8,
-                "–",
-                "failed",
-                "–",
-            )
-        )
+        row = [f.index, ", ".join(f"{v:.3f}" for v in f.target[:3]), "–", f"failed: {f.message}"]
+        rows.append((*row, *["–"] * (width - len(row) - 2), "failed", "–"))
     header = [
         "#",
         "target x, y, z [m]",
+        "INIT seed",
         "infeasible / failed stages",
-        *(f"U_SIS {plots.kind_label(k)}" for k in PAPER_KINDS),
-        *(f"F_E2LOG {plots.kind_label(k)}" for k in PAPER_KINDS),
+        *(f"U_SIS {kind_label(k)}" for k in PAPER_KINDS),
+        *(f"F_E2LOG {kind_label(k)}" for k in PAPER_KINDS),
         "COP accepted",
+        "COP ΔU_SIS",
+        "COP ΔF_E2LOG (of |INIT|)",
+        "‖x_COP − x_INIT‖ (scaled)",
+        "COP iterate / evaluations",
+        "F1: SIS raised F_E2LOG",
+        "F1: E2LOG raised U_SIS",
+        *(f"median error {kind_label(k)} ±{lv * 100:g} % [mm]" for lv in levels for k in PAPER_KINDS),
+        *(f"median σ(km)/km {kind_label(k)}" for k in PAPER_KINDS),
         "source",
         "time [s]",
     ]
-    return "<h2>Targets</h2>" + _table(header, sorted(rows, key=lambda r: r[0]))
+    note = (
+        "<p>COP columns show a_COP whether accepted or not (COP accepted: the posterior filter's verdict). "
+        "ΔU_SIS and ΔF_E2LOG: change against INIT relative to INIT's |value| (negative: better). "
+        "‖x_COP − x_INIT‖: distance in the optimiser's variables scaled to [0, 1] over the admissible box "
+        "(box diagonal √51 ≈ 7.1 on the paper preset); iterate: which evaluation of the COP run holds a_COP.</p>"
+    )
+    return "<h2>Targets</h2>" + _table(header, sorted(rows, key=lambda r: r[0]), "targets") + note
+
+
+REJECTED_STYLE = {"marker": {"color": "#98df8a", "symbol": "x", "size": 4}, "fillcolor": "rgba(255,255,255,0)"}
+"""Box style of the rejected a_COP: hollow, light green, cross markers (COP is filled green)."""
 
 
 def _figures(entries: Sequence[CampaignEntry]) -> list[tuple[str, go.Figure]]:
     kinds, levels = _kinds(entries), _levels(entries)
+    name = lambda k: kind_label(k) if k == COP_REJECTED else k  # noqa: E731  (plots label the known kinds)
     errors = {}
     for k in kinds:
-        errors[k] = {}
+        errors[name(k)] = {}
         for lv in levels:
             x = pooled_tracking(entries, k, lv)
-            errors[k][lv] = x[np.isfinite(x)]
+            errors[name(k)][lv] = x[np.isfinite(x)]
     stds = {}
     for k in kinds:
         s = pooled_estimation(entries, k)
-        stds[k] = s[np.all(np.isfinite(s), axis=1)]
+        stds[name(k)] = s[np.all(np.isfinite(s), axis=1)]
+    tracking = plots.tracking_box_figure(errors)
+    estimation = plots.estimation_box_figure(stds)
+    for fig in (tracking, estimation):
+        fig.update_traces(selector={"name": kind_label(COP_REJECTED)}, line={"color": "#2ca02c"}, **REJECTED_STYLE)
     pareto = plots.pareto_figure(pareto_points(entries), np.zeros(3), np.ones(3), axes=("F_Pi", "F_E2LOG"))
+    pareto.update_traces(selector={"name": kind_label(COP_REJECTED)}, marker={"color": "#98df8a", "symbol": "x"})
     pareto.update_xaxes(title_text="normalised F_Π: (F − F^O)/(F^N − F^O) [–]")
     pareto.update_yaxes(title_text="normalised F_E2LOG: (F − F^O)/(F^N − F^O) [–]")
     return [
@@ -495,28 +871,34 @@ def _figures(entries: Sequence[CampaignEntry]) -> list[tuple[str, go.Figure]]:
             "Fig. 3: cost convergence (mean ± 1σ over targets, normalised by the initial cost)",
             plots.convergence_figure(convergence_histories(entries)),
         ),
-        ("Fig. 4: positional mean integral error norm (all flights of all targets)", plots.tracking_box_figure(errors)),
         (
-            "Fig. 5: final relative standard deviation of kf and km (all EKF runs of all targets)",
-            plots.estimation_box_figure(stds),
+            "Fig. 4: positional mean integral error norm (all flights of all targets; COP accepted filled, "
+            "COP (rejected) hollow)",
+            tracking,
+        ),
+        (
+            "Fig. 5: final relative standard deviation of kf and km (all EKF runs of all targets; COP accepted "
+            "filled, COP (rejected) hollow)",
+            estimation,
         ),
         ("Pareto view: every computed point, normalised per target (utopia 0, nadir 1)", pareto),
     ]
 
 
 def build_report(result: CampaignResult) -> str:
-    """The campaign's self-contained HTML page: setup, findings F1-F5, statistics, targets, Figs. 3-5 and
-    the Pareto scatter (:func:`cop_app.plots.figure_to_html`)."""
+    """The campaign's self-contained HTML page: setup, findings F1-F5 with their rules and intervals,
+    statistics, the per-target table, Figs. 3-5 and the Pareto scatter (:func:`cop_app.plots.figure_to_html`)."""
     entries = result.entries
     found = result.findings if result.findings else findings(entries)
     setup = "<h2>Setup</h2>" + _table(["", ""], _setup_rows(result), "setup")
-    rows = [(f.id, f.claim, "yes" if f.reproduced else "no", f.statement) for f in found]
+    rows = [(f.id, f.claim, f.verdict or ("yes" if f.reproduced else "no"), f.rule, f.statement) for f in found]
     finding_table = (
         "<h2>Findings of the paper, as measured</h2>"
-        + _table(["", "paper's claim", "reproduced", "measured"], rows, "findings")
-        + "<p>Decision rules: see <code>cop_app.report</code>. Statistics pool every flight (EKF run) of every "
-        "finished target; diverged flights and failed runs are counted and left out. The Π- and Θ-optimal "
-        "trajectories are shown for completeness and take no part in the findings.</p>"
+        + _table(["", "paper's claim", "verdict", "verdict rule", "measured"], rows, "findings")
+        + f"<p>Rule of every verdict: {html.escape(VERDICT_RULE)}. Statistics pool every flight (EKF run) of every "
+        "finished target; diverged flights and failed runs are counted and left out. COP means the accepted "
+        "a_COP only. The Π- and Θ-optimal trajectories are shown for completeness and take no part in the "
+        "findings.</p>"
     )
     tables = setup + finding_table
     if entries:
