@@ -15,6 +15,7 @@ reruns (other processes, a Dask worker) are compared at rtol 1e-10.
 
 from __future__ import annotations
 
+import html
 import json
 import os
 import signal
@@ -175,7 +176,7 @@ def test_pool_campaign_stores_every_stage_and_the_evaluation_blob(pool_campaign,
     result, events = pool_campaign
     with ResultStore(result.paths["store"]) as store:
         for e in result.entries:
-            assert e.problem_key == pipeline.problem_for(preset, e.target).problem_key()
+            assert e.problem_key == campaign.target_problems(preset, result.targets, SEED)[e.index].problem_key()
             assert set(store.list_stages(e.problem_key)) == set(pipeline.STAGES)
             blob = store.get_blob(e.problem_key, campaign.EVAL_BLOB)
             assert blob is not None and blob["evaluation_key"] == campaign.evaluation_key(preset)
@@ -203,6 +204,48 @@ def test_u_sis_and_convergence_histories_are_consistent(pool_campaign) -> None:
         assert hist["sis"][0]["sis"][0] == pytest.approx(e.u_sis(e.stages["init"].F), rel=1e-9)  # starts at INIT
 
 
+def test_two_targets_of_one_campaign_get_different_initial_trajectories(pool_campaign, preset) -> None:
+    result, _ = pool_campaign
+    e0, e1 = result.entries[:2]
+    assert e0.init_seed == campaign.init_seed(SEED, 0) and e1.init_seed == campaign.init_seed(SEED, 1)
+    assert e0.init_seed != e1.init_seed
+    problems = campaign.target_problems(preset, result.targets, SEED)
+    assert [p.planning.seed for p in problems[:2]] == [e0.init_seed, e1.init_seed]
+    # the random draws differ by the seed alone: the same target with the two seeds draws other way-points
+    flight = get_flight(preset)
+    same_target = [p.with_changes(trajectory={"target": list(problems[0].trajectory.target)}) for p in problems[:2]]
+    _, x_a = pipeline.initial_guess(same_target[0], flight)
+    _, x_b = pipeline.initial_guess(same_target[1], flight)
+    assert np.max(np.abs(x_a - x_b)) > 0.05
+    # and the stored INITs (after preconditioning) differ in the interior way-points
+    n_wp = e0.stages["init"].z.size - 3
+    assert np.max(np.abs(e0.stages["init"].z[:n_wp] - e1.stages["init"].z[:n_wp])) > 1e-3
+    # recorded in the results
+    doc = json.loads(result.paths["results"].read_text())
+    assert [r["init_seed"] for r in doc["entries"]] == [e.init_seed for e in result.entries]
+    assert doc["per_target_init"] is True
+    # the old behaviour stays available: one seed for all
+    shared = campaign.target_problems(preset, result.targets, SEED, per_target_init=False)
+    assert {p.planning.seed for p in shared} == {preset.planning.seed}
+
+
+def test_rejected_cop_is_reported_beside_the_accepted(pool_campaign) -> None:
+    result, _ = pool_campaign
+    stats = report.statistics(result.entries)
+    accepted = [e for e in result.entries if e.cop_accepted]
+    assert stats["targets"]["cop"] == len(accepted)
+    for lv in stats["levels"]:
+        pooled = np.concatenate([e.tracking_errors("cop", lv) for e in accepted]) if accepted else np.zeros(0)
+        np.testing.assert_array_equal(report.pooled_tracking(result.entries, "cop", lv), pooled)
+    rows = report.per_target_rows(result.entries)
+    for e, r in zip(result.entries, rows, strict=True):
+        assert r["cop_accepted"] == e.cop_accepted
+        d = e.distance["cop"]
+        assert 1 <= d["iterate"] <= d["evaluations"] == len(e.stages["cop"].result.history["U"])
+        np.testing.assert_array_equal(e.stages["cop"].result.history["z"][d["iterate"] - 1], e.stages["cop"].z)
+        assert e.distance["init"]["scaled"] == 0.0 and d["scaled"] > 0
+
+
 # ------------------------------------------------------------------------------------------------ outputs
 def test_report_holds_every_figure_and_the_findings_table(pool_campaign) -> None:
     result, _ = pool_campaign
@@ -216,7 +259,7 @@ def test_report_holds_every_figure_and_the_findings_table(pool_campaign) -> None
     table = page.split('<table class="findings">')[1].split("</table>")[0]
     assert table.count("<tr>") == 6  # header + F1..F5
     for f in result.findings:
-        assert f">{f.id}<" in table and ("yes" if f.reproduced else "no") in table
+        assert f">{f.id}<" in table and f">{f.verdict}<" in table and html.escape(f.rule) in table
         assert any(ch.isdigit() for ch in f.statement)
     assert "median [mm]" in page and "median σ(kf)/kf" in page
     assert [f.id for f in result.findings] == ["F1", "F2", "F3", "F4", "F5"]
@@ -243,7 +286,7 @@ def test_results_json_and_csv_tables(pool_campaign, preset) -> None:
     assert [f["id"] for f in doc["findings"]] == ["F1", "F2", "F3", "F4", "F5"]
     kinds, levels = len(campaign.EVALUATED_KINDS), len(preset.evaluation.levels)
     tracking = result.paths["tracking"].read_text().splitlines()
-    assert tracking[0] == "target,kind,level,flight,error_m"
+    assert tracking[0] == "target,kind,level,flight,error_m,cop_accepted"
     assert len(tracking) - 1 == N_TARGETS * kinds * levels * preset.evaluation.flights
     est = result.paths["estimation"].read_text().splitlines()
     assert est[0].startswith("target,kind,run,rel_std_kf,rel_std_km,rel_err_kf,rel_err_km")
@@ -337,7 +380,7 @@ def test_killed_campaign_resumes_without_recomputing_finished_targets(preset, tm
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
-    keys = [pipeline.problem_for(preset, t).problem_key() for t in campaign.campaign_targets(preset, 3, SEED)]
+    keys = [p.problem_key() for p in campaign.target_problems(preset, campaign.campaign_targets(preset, 3, SEED), SEED)]
     try:
         deadline = time.monotonic() + 120
         while True:

@@ -11,6 +11,7 @@ Tchebycheff utility of :mod:`cop_app.tchebycheff`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import multiprocessing
 import time
@@ -166,24 +167,145 @@ def _u_sis(planned, F) -> float:
 
 def test_posterior_filter_keeps_only_points_that_improve_both_on_init(planned, flight):
     init, cop = planned.stages["init"], planned.stages["cop"]
+    delta = planned.preset.planning.filter_min_improvement
     F_init = _recomputed_F(flight, planned, init.z)
+    u_cap, e_cap = (1 - delta) * _u_sis(planned, F_init), F_init[2] - delta * abs(F_init[2])
     assert planned.cop_accepted == cop.accepted
     if cop.accepted:
         F_cop = _recomputed_F(flight, planned, cop.z)
-        assert _u_sis(planned, F_cop) < _u_sis(planned, F_init)
-        assert F_cop[2] < F_init[2]
+        assert _u_sis(planned, F_cop) < u_cap
+        assert F_cop[2] < e_cap
         return
-    # rejected: no feasible iterate of the COP run may improve both
+    # rejected: no feasible iterate of the COP run may improve both by delta
     h = cop.result.history
     tol = planned.preset.trajectory.end_tolerance_m
     improving = []
     for k, z in enumerate(h["z"]):
         F, g = flight.objectives(z, planned.start, planned.target)
         feasible = g[0] <= 1e-6 and np.linalg.norm(g[1:4]) <= tol * (1 + END_SLACK)
-        if feasible and _u_sis(planned, F) < _u_sis(planned, F_init) and F[2] < F_init[2]:
+        if feasible and _u_sis(planned, F) < u_cap and F[2] < e_cap:
             improving.append(k)
     assert not improving, f"COP rejected, yet iterates {improving} are feasible and improve both on INIT"
     assert "posterior filter" in cop.result.message
+
+
+def _synthetic_cop(planned, rows) -> pipeline.StageResult:
+    """A COP stage whose history holds the objective rows ``rows`` (all feasible, at INIT's z)."""
+    F = np.asarray(rows, float).reshape(-1, 3)
+    z = np.tile(planned.stages["init"].z, (len(F), 1))
+    hist = {"F_Pi": F[:, 0], "F_Theta": F[:, 1], "F_E2LOG": F[:, 2], "U": np.arange(len(F), 0, -1.0)}
+    hist.update(feasible=np.ones(len(F), bool), z=z, g_rotor=np.zeros(len(F)), end_error_m=np.zeros(len(F)))
+    res = dataclasses.replace(planned.stages["cop"].result, history=hist, status="max_evals", message="synthetic")
+    return pipeline.StageResult("cop", res)
+
+
+def _point_with(planned, u_target: float, e_target: float) -> np.ndarray:
+    """Objective values with U_SIS = u_target and F_E2LOG = e_target (F_Pi, F_Theta on the ray from the
+    utopia through INIT's, where U_SIS is affine in the ray parameter)."""
+    O, F0 = planned.utopia, planned.stages["init"].F
+    lo = np.array([O[0], O[1], e_target])
+    hi = np.array([F0[0], F0[1], e_target])
+    u_lo, u_hi = _u_sis(planned, lo), _u_sis(planned, hi)
+    t = (u_target - u_lo) / (u_hi - u_lo)
+    F = lo + t * (hi - lo)
+    assert _u_sis(planned, F) == pytest.approx(u_target, rel=1e-9)
+    return F
+
+
+@pytest.mark.parametrize("delta", [0.0, 0.01, 0.1])
+def test_filter_minimum_improvement_just_below_and_just_above(planned, delta):
+    result = dataclasses.replace(planned, preset=planned.preset.with_changes(planning={"filter_min_improvement": delta}))
+    F0 = planned.stages["init"].F
+    u0, e0 = _u_sis(planned, F0), F0[2]
+    u_cap, e_cap = (1 - delta) * u0, e0 - delta * abs(e0)
+    eps = 1e-6
+    inside = _point_with(planned, u_cap * (1 - eps), e_cap - eps * abs(e0))
+    short_u = _point_with(planned, u_cap * (1 + eps), e_cap - eps * abs(e0))  # U_SIS improves by just under delta
+    short_e = _point_with(planned, u_cap * (1 - eps), e_cap + eps * abs(e0))  # F_E2LOG improves by just under delta
+    for rows, accepted in (([short_u, short_e], False), ([short_u, inside, short_e], True)):
+        stage = pipeline.posterior_filter(result, _synthetic_cop(planned, rows))
+        assert stage.accepted is accepted, (delta, len(rows))
+        assert pipeline.improves_on_init(result, inside) and not pipeline.improves_on_init(result, short_u)
+        if accepted:
+            assert "iterate 2 of 3" in stage.result.message
+        else:
+            assert f"by {delta:.3g}" in stage.result.message and "no iterate improves" in stage.result.message
+
+
+def test_cap_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(5)
+    F0, A = np.array([2.0, 3.0, -5.0]), rng.normal(size=(3, 4))
+    goal = Goal("tchebycheff", utopia=(1.0, 1.0, -9.0), nadir=(4.0, 5.0, -1.0), normalised=True, caps=(0.4, -5.5))
+    x = rng.normal(size=4) * 0.1
+    J = goal.cap_jacobian(F0 + A @ x, A)
+    h = 1e-6
+    fd = np.column_stack(
+        [(goal.cap_excess(F0 + A @ (x + h * e)) - goal.cap_excess(F0 + A @ (x - h * e))) / (2 * h) for e in np.eye(4)]
+    )
+    np.testing.assert_allclose(J, fd, rtol=1e-6, atol=1e-9)
+    # the capped U_SIS is the Tchebycheff utility: met iff both max-terms plus the rho-sum are below the cap
+    F = F0 + A @ x
+    assert goal.caps_met(F) == bool(
+        tch.tchebycheff(F, goal.utopia, goal.nadir, (0.5, 0.5, 0.0), 1e-4, True) < 0.4 and F[2] < -5.5
+    )
+    assert (np.max(goal.cap_excess(F)[:2]) < 0) == (goal.u_sis(F) < 0.4)
+
+
+class _DictStore:
+    """The three store methods plan() uses, holding stage payloads in a dict."""
+
+    def __init__(self, stages):
+        self.stages = dict(stages)
+
+    def put_problem(self, key, preset):
+        pass
+
+    def get_stage(self, key, name):
+        return self.stages.get(name)
+
+    def put_stage(self, key, name, payload):
+        self.stages[name] = payload
+
+
+@pytest.mark.parametrize("method", ["gradient", "cobyla"])
+def test_constrained_cop_returns_a_point_better_than_init_on_both_or_says_why_not(planned, flight, method):
+    problem = planned.preset.with_changes(planning={"cop_mode": "constrained", "optimizer": method, "max_evals": 60})
+    known = {n: planned.stages[n].to_payload() for n in ("init", "pi", "theta", "e2log", "sis")}
+    result = pipeline.plan(problem, store=_DictStore(known))
+    assert result.from_store == ["init", "pi", "theta", "e2log", "sis"]  # only COP was optimised
+    cop = result.stages["cop"]
+    delta = problem.planning.filter_min_improvement
+    F_init = _recomputed_F(flight, planned, planned.stages["init"].z)
+    if cop.accepted:
+        assert cop.result.ok
+        F = _recomputed_F(flight, planned, cop.z)  # independent of the optimiser's bookkeeping
+        assert _u_sis(planned, F) < (1 - delta) * _u_sis(planned, F_init)
+        assert F[2] < F_init[2] - delta * abs(F_init[2])
+        _, g = flight.objectives(cop.z, planned.start, planned.target)
+        assert g[0] <= 1e-6 and np.linalg.norm(g[1:4]) <= problem.trajectory.end_tolerance_m * (1 + END_SLACK)
+    else:
+        assert cop.result.status == "infeasible"
+        assert "constrained COP found no feasible point" in cop.result.message
+
+
+def test_constrained_cop_with_unreachable_caps_is_infeasible_with_the_reason(planned, flight):
+    init = planned.stages["init"]
+    goal = Goal(
+        "tchebycheff",
+        weights=pipeline.COP_WEIGHTS,
+        utopia=tuple(planned.utopia),
+        nadir=tuple(planned.nadir),
+        normalised=True,
+        caps=(0.0, float(init.F[2])),  # U_SIS >= 0 everywhere: U_SIS < 0 cannot be met
+    )
+    res = optimize(flight, goal, init.z, planned.start, planned.target, max_evals=15)
+    assert res.status == "infeasible" and "no feasible point" in res.message
+    assert not res.history["feasible"].any()
+    stage = pipeline.posterior_filter(
+        dataclasses.replace(planned, preset=planned.preset.with_changes(planning={"cop_mode": "constrained"})),
+        pipeline.StageResult("cop", res),
+    )
+    assert not stage.accepted and "constrained COP found no feasible point" in stage.result.message
 
 
 def test_the_filter_measure_is_the_sis_utility(planned):
