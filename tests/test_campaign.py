@@ -246,6 +246,37 @@ def test_rejected_cop_is_reported_beside_the_accepted(pool_campaign) -> None:
         assert e.distance["init"]["scaled"] == 0.0 and d["scaled"] > 0
 
 
+@pytest.mark.parametrize(
+    ("argv", "optimizer", "mode", "per_target"),
+    [
+        ([], "gradient", "paper", True),
+        (["--optimizer", "cobyla", "--cop-mode", "constrained"], "cobyla", "constrained", True),
+        (["--cop-mode", "paper", "--shared-init"], "gradient", "paper", False),
+    ],
+)
+def test_campaign_command_sets_the_optimizer_and_the_cop_mode(
+    argv, optimizer, mode, per_target, tmp_path, monkeypatch
+) -> None:
+    from cop_app import cli
+
+    seen = {}
+
+    def fake_run(preset, **kw):
+        seen.update(preset=preset, **kw)
+        return campaign.CampaignResult(
+            preset, np.zeros((0, 4)), 0, 0, None, [], [], report.findings([]), 0.0, {"report": tmp_path}, "complete"
+        )
+
+    monkeypatch.setattr(campaign, "run_campaign", fake_run)
+    rc = cli.main(["campaign", "--preset", "demo", "--no-store", "--out", str(tmp_path), *argv])
+    assert rc == 0
+    assert seen["preset"].planning.optimizer == optimizer and seen["preset"].planning.cop_mode == mode
+    assert seen["per_target_init"] is per_target
+    with pytest.raises(SystemExit) as exc:  # argparse names the option and its choices
+        cli.main(["campaign", "--cop-mode", "sometimes", "--no-store"])
+    assert exc.value.code == 2
+
+
 # ------------------------------------------------------------------------------------------------ outputs
 def test_report_holds_every_figure_and_the_findings_table(pool_campaign) -> None:
     result, _ = pool_campaign
