@@ -205,3 +205,18 @@ def test_per_target_rows_give_the_cop_change_and_distance() -> None:
     assert r["cop_e2log_change"] == pytest.approx((-6.0 + 2.0) / 2.0)
     assert r["cop_scaled_distance"] == 0.5 and r["cop_iterate"] == 3 and r["init_seed"] == 0
     assert rows[1]["cop_accepted"] is False
+
+
+def test_box_plots_show_accepted_and_rejected_cop_distinguishably() -> None:
+    entries = [entry(0), entry(1, accepted=False, cop_error=1.0), entry(2)]
+    figs = dict(report._figures(entries))
+    for title, fig in figs.items():
+        if not title.startswith(("Fig. 4", "Fig. 5")):
+            continue
+        cop = [t for t in fig.data if t.name == "COP"]
+        rejected = [t for t in fig.data if t.name == "COP (rejected)"]
+        assert cop and len(rejected) == len(cop)  # one box each per subplot
+        assert rejected[0].fillcolor == "rgba(255,255,255,0)" and rejected[0].marker.symbol == "x"
+        assert cop[0].fillcolor != rejected[0].fillcolor
+        if title.startswith("Fig. 4"):  # the accepted box holds the accepted targets' flights only
+            assert max(cop[0].y) < 0.1 and min(rejected[0].y) >= 1.0
