@@ -306,9 +306,11 @@ def bootstrap_interval(
     """Percentile bootstrap interval of ``statistic(indices)`` over ``n`` units (targets).
 
     ``statistic`` receives an integer array of ``n`` unit indices drawn with replacement and returns
-    a float (NaN where undefined). Returns ``(low, high, undefined_fraction)``; the bounds are NaN if
-    ``n < 2`` or the statistic was undefined in any resample (``scipy.stats.bootstrap``,
-    ``method="percentile"``).
+    a float (NaN where undefined, e.g. a resample without any accepted a_COP). Returns ``(low, high,
+    undefined_fraction)`` (``scipy.stats.bootstrap``, ``method="percentile"``). Resamples where the
+    statistic is undefined are left out of the percentiles as long as they are at most (1 −
+    confidence)/2 of all (2.5 %: however they would have fallen, they could move a bound by at most
+    that tail); beyond that, or for ``n < 2``, the bounds are NaN.
     """
     if n < 2:
         return math.nan, math.nan, 1.0
@@ -325,9 +327,13 @@ def bootstrap_interval(
         )
     dist = np.asarray(res.bootstrap_distribution, float)
     undefined = float(np.mean(~np.isfinite(dist))) if dist.size else 1.0
-    if undefined > 0:
+    if undefined == 0:
+        return float(res.confidence_interval.low), float(res.confidence_interval.high), 0.0
+    alpha = 1.0 - confidence
+    if undefined > alpha / 2:
         return math.nan, math.nan, undefined
-    return float(res.confidence_interval.low), float(res.confidence_interval.high), 0.0
+    low, high = np.percentile(dist[np.isfinite(dist)], [100 * alpha / 2, 100 * (1 - alpha / 2)])
+    return float(low), float(high), undefined
 
 
 def decide(estimate: float, low: float, high: float, threshold: float) -> str:

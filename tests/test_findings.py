@@ -114,10 +114,26 @@ def test_bootstrap_of_a_fraction_is_the_binomial_spread() -> None:
     assert lo == pytest.approx(0.7 - half, abs=0.06) and hi == pytest.approx(0.7 + half, abs=0.06)
 
 
-def test_bootstrap_is_undefined_when_a_resample_has_no_data() -> None:
+def test_bootstrap_is_undefined_when_many_resamples_have_no_data() -> None:
     has = np.array([True] + [False] * 19)  # one target with data: most resamples miss it
     lo, hi, undefined = report.bootstrap_interval(20, lambda i: 1.0 if has[i].any() else math.nan)
     assert math.isnan(lo) and math.isnan(hi) and 0.2 < undefined < 0.5  # (19/20)^20 = 0.36
+
+
+def test_bootstrap_leaves_out_a_few_undefined_resamples() -> None:
+    # 8 of 20 targets have data: (12/20)^20 = 4e-5 of the resamples miss them all, far below 2.5 %
+    rng = np.random.default_rng(6)
+    x = rng.normal(3.0, 1.0, 20)
+    has = np.arange(20) < 8
+
+    def mean_with_data(i):
+        sel = i[has[i]]
+        return float(np.mean(x[sel])) if sel.size else math.nan
+
+    lo, hi, undefined = report.bootstrap_interval(20, mean_with_data, n_resamples=4000)
+    assert undefined < 0.01 and lo < np.mean(x[has]) < hi
+    half = 1.959964 * x[has].std(ddof=1) / math.sqrt(8)
+    assert hi - lo == pytest.approx(2 * half, rel=0.35)  # the resampled count of data targets adds spread
 
 
 def test_decide_and_combine_follow_the_stated_rule() -> None:
