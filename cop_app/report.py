@@ -544,6 +544,8 @@ def _f4(entries) -> Finding:
         f"{_fmt(_nanmedian(de) * 100, ' %')} of |INIT|; median scaled distance ‖x_COP − x_INIT‖ "
         f"{_fmt(_nanmedian(dist))}; {claim.describe()}"
     )
+    if m < len(entries):
+        statement += f" ({len(entries) - m} targets without a COP stage, e.g. an infeasible INIT, left out)"
     numbers = {
         "targets": m,
         "accepted": int(acc.sum()),
