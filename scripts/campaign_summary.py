@@ -33,9 +33,12 @@ def summary(doc: dict, title: str = "") -> str:
         out.append(f"#### {title}\n")
     acc = sum(e["cop_accepted"] for e in doc["entries"])
     n = len(doc["entries"])
+    with_cop = sum("cop" in e["statuses"] for e in doc["entries"])
+    bad_init = [e["index"] for e in doc["entries"] if e["statuses"].get("init") == "infeasible"]
     out.append(
         f"{n}/{doc['targets']} targets, {doc['optimizer']}, COP mode {doc['cop_mode']}, wall time "
-        f"{doc['wall_time_s']:.0f} s ({doc['wall_time_s'] / 60:.1f} min), a_COP accepted {acc}/{n}; "
+        f"{doc['wall_time_s']:.0f} s ({doc['wall_time_s'] / 60:.1f} min), a_COP accepted {acc}/{with_cop} "
+        f"targets with a COP stage; infeasible INIT (plan ended): {len(bad_init)} {bad_init or ''}; "
         f"failures {len(doc['failures'])}.\n"
     )
     out.append("| finding | verdict | claims (estimate, 95 % CI, threshold: outcome) |")
