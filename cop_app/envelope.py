@@ -1,5 +1,5 @@
 r"""Flight envelope: the limits a plan must respect beyond the paper's rotor speeds (a deviation,
-README "Where COP Studio deviates from the paper", item 9).
+README "Where COP Studio deviates from the paper", item 11).
 
 The paper calls the preconditioned trajectory "dynamically feasible" and :math:`\mathcal A` the
 admissible set, but constrains only the rotor speeds along the nominal closed loop. With exact
