@@ -129,7 +129,7 @@ def _preset_from_args(args) -> tuple:
 
 
 def _store(args):
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     if getattr(args, "no_store", False):
         return None
@@ -195,8 +195,8 @@ def _format_table(result, extra=()) -> str:
 
 
 def cmd_plan(args) -> int:
-    from cop_app import pipeline
-    from cop_app.tchebycheff import validate_rho, validate_weights
+    from cop_app.planning import pipeline
+    from cop_app.planning.tchebycheff import validate_rho, validate_weights
 
     preset, target = _preset_from_args(args)
     weights = None
@@ -214,7 +214,7 @@ def cmd_plan(args) -> int:
         f"preset {preset.name}: target {np.round(problem.trajectory.resolved_target(), 3).tolist()}, "
         f"T = {preset.trajectory.duration_s} s, {preset.trajectory.pieces} pieces, optimizer {preset.planning.optimizer}"
     )
-    from cop_app.flight import get_flight
+    from cop_app.core.flight import get_flight
 
     t0 = time.perf_counter()
     build = get_flight(problem).build
@@ -257,9 +257,9 @@ def cmd_plan(args) -> int:
 
 def cmd_front(args) -> int:
     """The Pareto front's sweep on a worker pool (``app.front_sweep.run_headless``), then its CSV."""
-    from cop_app import front, pipeline
     from cop_app.app.front_sweep import run_headless
-    from cop_app.tchebycheff import validate_rho
+    from cop_app.planning import front, pipeline
+    from cop_app.planning.tchebycheff import validate_rho
 
     preset, target = _preset_from_args(args)
     front.divisions(args.step, "--step")
@@ -304,7 +304,8 @@ def cmd_front(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from cop_app import export, pipeline
+    from cop_app.io import export
+    from cop_app.planning import pipeline
 
     preset, target = _preset_from_args(args)
     if args.n_jc is not None:
@@ -396,7 +397,7 @@ def cmd_export(args) -> int:
 
 def cmd_serve(args) -> int:
     from cop_app.app.access import check_bind  # light: the address is checked before viser is imported
-    from cop_app.store import check_store_path, default_store_path
+    from cop_app.io.store import check_store_path, default_store_path
 
     _check_int(args.workers, "--workers", *WORKERS_RANGE)
     check_bind(args.host, args.port, port_auto=args.port_auto)  # fails fast: nothing is started
@@ -417,7 +418,7 @@ def cmd_serve(args) -> int:
 
 
 def cmd_campaign(args) -> int:
-    from cop_app.campaign import run_campaign_cli
+    from cop_app.evaluation.campaign import run_campaign_cli
 
     preset, _ = _preset_from_args(args)
     targets = check_campaign_targets(args.targets, "--targets")
@@ -442,13 +443,13 @@ def cmd_campaign(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from cop_app.bench import run_benchmarks
+    from cop_app.benchmark.bench import run_benchmarks
 
     return run_benchmarks(preset=args.preset, json_path=args.json, quick=args.quick, build=args.build)
 
 
 def cmd_store(args) -> int:
-    from cop_app.store import check_store, default_store_path, export_store, repair_store
+    from cop_app.io.store import check_store, default_store_path, export_store, repair_store
 
     path = Path(args.store).expanduser() if args.store else default_store_path()
     if args.action == "export":
@@ -597,7 +598,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
-    from cop_app.store import StoreError
+    from cop_app.io.store import StoreError
 
     try:
         return args.func(args)

@@ -73,7 +73,7 @@ OBJECTIVE_KEYS: tuple[str, ...] = tuple(o.key for o in Objective)
 
 
 class Status(StrEnum):
-    """How an optimisation ended (:class:`cop_app.optimize.OptimizationResult.status`)."""
+    """How an optimisation ended (:class:`cop_app.planning.optimize.OptimizationResult.status`)."""
 
     CONVERGED = "converged"
     MAX_EVALS = "max_evals"

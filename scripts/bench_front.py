@@ -32,14 +32,14 @@ from pathlib import Path
 
 
 def bench_preset(name: str, workers: int, bench_store: Path) -> dict:
-    from cop_app import pipeline
     from cop_app.app.controller import Studio
     from cop_app.app.front_sweep import FrontSweep
     from cop_app.app.jobs import JobManager, JobSpec
     from cop_app.app.workers import warmup
     from cop_app.config import load_preset
-    from cop_app.front import FEASIBLE_STATUSES
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
+    from cop_app.planning import pipeline
+    from cop_app.planning.front import FEASIBLE_STATUSES
 
     preset = load_preset(name)
     with ResultStore(bench_store) as store:

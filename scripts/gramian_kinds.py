@@ -21,10 +21,11 @@ import sys
 
 import numpy as np
 
-from cop_app import observability, pipeline
 from cop_app.config import load_preset
-from cop_app.flight import get_flight
-from cop_app.model import NP, NX
+from cop_app.core import observability
+from cop_app.core.flight import get_flight
+from cop_app.core.model import NP, NX
+from cop_app.planning import pipeline
 
 KINDS = ("init", "sis", "e2log", "cop")
 

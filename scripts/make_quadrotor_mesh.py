@@ -1,7 +1,7 @@
 """Build the quadrotor mesh ``static/quadrotor.glb`` shown in the COP Studio 3D view.
 
 A small "+"-configuration quadrotor from trimesh primitives, in metres, body frame (x forward,
-y left, z up), centred at the centre of mass. Rotor numbering follows ``cop_app.model``: 1 front
+y left, z up), centred at the centre of mass. Rotor numbering follows ``cop_app.core.model``: 1 front
 (+x, red so the heading is visible), 2 left (+y), 3 back (-x), 4 right (-y).
 
 Parts: a central body box 0.08 x 0.08 x 0.03 m, two crossed arms of length 2 x 0.17 m along x and

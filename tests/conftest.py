@@ -28,6 +28,6 @@ def paper_preset():
 
 @pytest.fixture(scope="session")
 def demo_flight(demo_preset):
-    from cop_app.flight import get_flight
+    from cop_app.core.flight import get_flight
 
     return get_flight(demo_preset)

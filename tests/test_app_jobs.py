@@ -16,7 +16,7 @@ import pytest
 
 from cop_app.app.controller import Studio
 from cop_app.app.state import simplex_rescale
-from cop_app.pipeline import SINGLE_STAGES, STAGES
+from cop_app.planning.pipeline import SINGLE_STAGES, STAGES
 
 
 def wait_for(predicate, timeout: float = 60.0, what: str = "condition") -> None:
@@ -236,7 +236,7 @@ def test_points_table_marks_a_dominated_point_and_names_the_dominating_one(studi
     import re
 
     from cop_app.app.panels import points_html
-    from cop_app.pipeline import StageResult
+    from cop_app.planning.pipeline import StageResult
 
     s = studio.state
     with s.lock:
@@ -354,7 +354,7 @@ def test_an_infeasible_point_shows_its_reason_and_is_not_exported(studio):
     import dataclasses
 
     from cop_app.app.panels import points_html, status_markdown
-    from cop_app.pipeline import StageResult
+    from cop_app.planning.pipeline import StageResult
 
     s = studio.state
     with s.lock:

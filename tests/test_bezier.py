@@ -1,4 +1,4 @@
-"""Tests of ``cop_app.bezier`` against independent oracles.
+"""Tests of ``cop_app.core.bezier`` against independent oracles.
 
 Oracles: ``scipy.interpolate.BPoly`` (Bernstein piecewise polynomial with its own derivative), the way-point
 conditions themselves, ``numpy.polynomial.polynomial.polyval`` for the power basis, and the closed-form
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from numpy.polynomial import polynomial as npoly
 from scipy.interpolate import BPoly
 
-from cop_app.bezier import (
+from cop_app.core.bezier import (
     POLY_CSV_HEADER,
     DecisionLayout,
     PiecewiseBezier,

@@ -1,4 +1,4 @@
-"""Tests of the evaluation campaign (``cop_app.campaign``) and its findings/report (``cop_app.report``).
+"""Tests of the evaluation campaign (``cop_app.evaluation.campaign``) and its findings/report (``cop_app.evaluation.report``).
 
 A tiny campaign (demo preset, 2 targets in the demo's box, 20 evaluations per optimisation) is run once
 per module on the local process pool and checked against the golden summary in
@@ -29,10 +29,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cop_app import campaign, evaluation, pipeline, report
 from cop_app.config import PresetError, load_preset
-from cop_app.flight import get_flight
-from cop_app.store import ResultStore
+from cop_app.core.flight import get_flight
+from cop_app.evaluation import campaign, report
+from cop_app.evaluation import monte_carlo as evaluation
+from cop_app.io.store import ResultStore
+from cop_app.planning import pipeline
 
 GOLDEN = Path(__file__).resolve().parent / "golden" / "campaign_demo.json"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -374,9 +376,9 @@ _KILL_SCRIPT = textwrap.dedent(
     """
     import json, sys, time
     from pathlib import Path
-    from cop_app import campaign
+    from cop_app.evaluation import campaign
     from cop_app.config import preset_from_dict
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     def stall(p):
         # hold the coordinator in the middle of target 1 (after its SIS stage began) until killed

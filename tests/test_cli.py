@@ -17,8 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cop_app import cli, export, pipeline
+from cop_app import cli
 from cop_app.config import load_preset
+from cop_app.io import export
+from cop_app.planning import pipeline
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -281,7 +283,7 @@ def test_bench_quick_writes_json_with_the_core_figures_and_their_spread(capsys, 
 
 def test_an_identical_point_is_answered_from_the_store(first_plan, cli_store, capsys):
     """``plan --weights 0.2 0.3 0.5`` twice stores one point; the second call optimises nothing."""
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     argv = ["plan", "--preset", "demo", "--store", str(cli_store), "--weights", "0.2", "0.3", "0.5"]
     code, out, err = _run(capsys, *argv)

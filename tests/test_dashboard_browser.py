@@ -230,7 +230,7 @@ def test_selecting_a_point_updates_the_box_plots(page, app):
 
 
 def test_csv_download_is_a_valid_trajectory(page, app):
-    from cop_app.export import read_polynomial_csv, read_sampled_csv
+    from cop_app.io.export import read_polynomial_csv, read_sampled_csv
 
     tab(page, "Export")
     with page.expect_download(timeout=30_000) as info:

@@ -1,4 +1,4 @@
-"""Flight-envelope constraints (``cop_app.envelope`` in the compiled graph of ``cop_app.flight``).
+"""Flight-envelope constraints (``cop_app.core.envelope`` in the compiled graph of ``cop_app.core.flight``).
 
 Oracles: central differences of each family's symbolic terms; the NumPy :func:`envelope.measure`
 (Bézier evaluation, rotation matrices, flatness) against the graph's per-family maxima; plans of
@@ -16,10 +16,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cop_app import envelope, pipeline
 from cop_app.config import PresetError, load_preset
-from cop_app.flight import get_flight
-from cop_app.optimize import Goal, optimize
+from cop_app.core import envelope
+from cop_app.core.flight import get_flight
+from cop_app.planning import pipeline
+from cop_app.planning.optimize import Goal, optimize
 
 LITERAL_GOLDEN = Path(__file__).resolve().parent / "golden" / "literal_demo.json"
 OFF = {k: False for k in envelope.LIMIT_KEY.values()}
@@ -133,7 +134,7 @@ def test_preconditioning_a_wild_random_init_ends_feasible(demo):
 
 
 def test_an_impossible_limit_ends_with_a_status_naming_it(demo, tmp_path):
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     preset, _ = demo
     impossible = preset.with_changes(envelope={"tracking_error_max_m": 0.001}, planning={"precondition_max_evals": 8})
@@ -186,7 +187,7 @@ def test_paper_literal_preset_switches_every_limit_off():
 def _check_exported_stages(preset_name: str, **planning) -> None:
     """Every stage of a plan, exported as a sampled CSV (100 Hz): the flight inside the box to 1 cm and
     within e_max (+ 0.1 %) of its reference, at every row of the file."""
-    from cop_app import export
+    from cop_app.io import export
 
     preset = load_preset(preset_name)
     if planning:

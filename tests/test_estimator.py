@@ -1,11 +1,11 @@
-"""Tests of ``cop_app.estimator`` (EKF on the augmented state, paper Sec. IV-B).
+"""Tests of ``cop_app.estimation.estimator`` (EKF on the augmented state, paper Sec. IV-B).
 
 Oracles: central finite differences of the RK4 step (through ⊞/⊟) for the Jacobians F and G, an
-independent NumPy RK4 of :func:`cop_app.model.dynamics_function`, the model's own
+independent NumPy RK4 of :func:`cop_app.core.model.dynamics_function`, the model's own
 ``specific_force_body``, chi-square bounds of the NEES (``scipy.stats.chi2``) on Monte-Carlo runs whose
 initial errors are drawn from P0, and batched-equals-looped.
 
-Flights: a closed-loop Lissajous flight of the Lee controller (:mod:`cop_app.controller`) with
+Flights: a closed-loop Lissajous flight of the Lee controller (:mod:`cop_app.core.controller`) with
 zero-order-hold inputs (the "exciting" flight, x/y/z and yaw excited), and an exact hover with
 constant hover input (the "hover-like" flight, where km is unobservable).
 """
@@ -21,10 +21,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2
 
-from cop_app import estimator as est
 from cop_app.config import ControllerGains, EstimationOptions, MetricOptions, VehicleParams
-from cop_app.controller import controller_function
-from cop_app.model import dynamics_function, hover_input, hover_state, specific_force_body
+from cop_app.core.controller import controller_function
+from cop_app.core.model import dynamics_function, hover_input, hover_state, specific_force_body
+from cop_app.estimation import estimator as est
 
 VEHICLE = VehicleParams()
 METRICS = MetricOptions()

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cop_app import evaluation, pipeline
-from cop_app.flight import FlightStructure
+from cop_app.core.flight import FlightStructure
+from cop_app.evaluation import monte_carlo as evaluation
+from cop_app.planning import pipeline
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
-"""Tests of ``cop_app.export``: the files are checked against independent oracles, not against themselves.
+"""Tests of ``cop_app.io.export``: the files are checked against independent oracles, not against themselves.
 
 * The sampled CSV is read back, its reference re-built by quintic Hermite interpolation of the exported samples
   and derivatives (``scipy.interpolate.BPoly.from_derivatives``) and flown with SciPy's DOP853 through the NumPy
-  closed loop of :mod:`cop_app.reference`; the exported flight columns must match that flight.
+  closed loop of :mod:`cop_app.benchmark.reference`; the exported flight columns must match that flight.
 * At the RK4 rate the exported rows must be the stored nominal flight of the compiled core.
 * The polynomial CSV, evaluated by its own Horner reader, must be the Bézier curve.
 """
@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 from scipy.interpolate import BPoly
 
-from cop_app import export, reference
-from cop_app.bezier import POLY_CSV_HEADER, random_waypoints
-from cop_app.flight import FlightStructure
+from cop_app.benchmark import reference
+from cop_app.core.bezier import POLY_CSV_HEADER, random_waypoints
+from cop_app.core.flight import FlightStructure
+from cop_app.io import export
 
 EXPECTED_COLUMNS = (
     "t_s, x_d_m, y_d_m, z_d_m, yaw_d_rad, vx_d_m_s, vy_d_m_s, vz_d_m_s, yaw_rate_d_rad_s, ax_d_m_s2, ay_d_m_s2, "
@@ -331,7 +332,7 @@ def test_default_loaders_read_the_sampled_csv_and_the_sidecar_holds_the_metadata
 
 
 def test_flatness_columns_are_the_flatness_of_the_reference(problem, demo_flight):
-    from cop_app import flatness
+    from cop_app.core import flatness
 
     preset, z, start, target = problem
     data = export.read_sampled_csv(export.sampled_csv(preset, z, start, target, rate_hz=50.0))
@@ -400,7 +401,7 @@ def test_timescale_stretches_time_and_scales_rates_by_powers_of_one_over_s(probl
         np.testing.assert_allclose(columns(slow, names), columns(base, names) / s**order, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(columns(slow, JERK), columns(base, JERK) / s**3, rtol=1e-10, atol=1e-12)
     # flatness of the slower reference: the base file's accelerations / s^2, jerk / s^3 and yaw rate / s
-    from cop_app import flatness
+    from cop_app.core import flatness
 
     v = preset.vehicle
     acc = columns(base, ("ax_d_m_s2", "ay_d_m_s2", "az_d_m_s2")) / s**2

@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from cop_app import cli, export, pipeline
+from cop_app import cli
+from cop_app.io import export
+from cop_app.planning import pipeline
 
 
 def _run(capsys, *argv):

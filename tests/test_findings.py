@@ -1,4 +1,4 @@
-"""Tests of the findings' statistics (:mod:`cop_app.report`) on synthetic campaigns with known answers.
+"""Tests of the findings' statistics (:mod:`cop_app.evaluation.report`) on synthetic campaigns with known answers.
 
 No flight is compiled: campaign entries are built by hand (:func:`entry`) with chosen objective values,
 tracking errors and EKF standard deviations, so every number the report computes has a closed form.
@@ -13,10 +13,10 @@ import math
 import numpy as np
 import pytest
 
-from cop_app import report
-from cop_app.campaign import CampaignEntry
-from cop_app.optimize import OptimizationResult
-from cop_app.pipeline import StageResult
+from cop_app.evaluation import report
+from cop_app.evaluation.campaign import CampaignEntry
+from cop_app.planning.optimize import OptimizationResult
+from cop_app.planning.pipeline import StageResult
 
 LEVELS = (0.01, 0.05)
 UTOPIA, NADIR = np.array([1.0, 1.0, -10.0]), np.array([3.0, 3.0, -1.0])

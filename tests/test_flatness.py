@@ -1,4 +1,4 @@
-"""Differential flatness (:mod:`cop_app.flatness`) against independent oracles.
+"""Differential flatness (:mod:`cop_app.core.flatness`) against independent oracles.
 
 * Body rates against central finite differences of the attitude, ``[omega]x = R^T dR/dt`` (SciPy rotations).
 * Attitude, body rates and thrust against the *flown* nominal closed loop of the compiled core on a gentle
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cop_app import flatness
-from cop_app.bezier import random_waypoints
-from cop_app.flight import FlightStructure
+from cop_app.core import flatness
+from cop_app.core.bezier import random_waypoints
+from cop_app.core.flight import FlightStructure
 
 
 def _random_curve(preset, seed):
@@ -144,8 +144,9 @@ def test_reference_flatness_is_what_the_closed_loop_flies_on_gentle_trajectories
     tilt, body rates 40 % -> 20 % of the peak rate; thrust within 0.1 %)."""
     from scipy.integrate import solve_ivp
 
-    from cop_app import export, reference
+    from cop_app.benchmark import reference
     from cop_app.config import load_preset
+    from cop_app.io import export
 
     preset = load_preset("crazyflie").with_changes(trajectory={"n_jc": 4})
     z, start, target = _gentle(preset)

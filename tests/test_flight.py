@@ -1,7 +1,7 @@
-"""Closed-loop flight and its exact sensitivities (cop_app.flight) against independent oracles.
+"""Closed-loop flight and its exact sensitivities (cop_app.core.flight) against independent oracles.
 
 Oracles: SciPy ``solve_ivp`` DOP853 of the same closed loop (NumPy right-hand side of
-:mod:`cop_app.reference`) and of the continuous sensitivity ODE
+:mod:`cop_app.benchmark.reference`) and of the continuous sensitivity ODE
 :math:`\\dot\\Pi = f_z \\Pi + f_p` (brief Sec. 5); central finite differences of whole flights in
 (kf, km) for Pi and Theta, and of the objectives in the decision vector for the reverse-mode
 gradients; the hover equilibrium; CasADi's virtual machine against the compiled library; the
@@ -26,10 +26,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp, trapezoid
 
-from cop_app import reference
-from cop_app.controller import lee_control
-from cop_app.flight import NZ, CompiledFlight, FlightStructure, _closed_loop, get_flight
-from cop_app.model import NP, NU, NX, hover_input
+from cop_app.benchmark import reference
+from cop_app.core.controller import lee_control
+from cop_app.core.flight import NZ, CompiledFlight, FlightStructure, _closed_loop, get_flight
+from cop_app.core.model import NP, NU, NX, hover_input
 
 SEEDS_ALL = np.eye(8)
 """Unit seeds of the 7 outputs (F_Pi, F_Theta, F_E2LOG, g_rotor, g_end x, y, z)."""
@@ -150,7 +150,7 @@ STATE_BOUNDS = {  # max |RK4 - DOP853| at dt = 10 ms; measured demo / paper in t
 def test_rk4_flight_and_f_pi_match_dop853(case, request):
     """States and F_Pi of the fixed-step RK4 flight against a tight DOP853 reference.
 
-    The states come from the NumPy closed loop of :mod:`cop_app.reference`; Pi from the
+    The states come from the NumPy closed loop of :mod:`cop_app.benchmark.reference`; Pi from the
     continuous sensitivity ODE. RK4 is 4th order: halving dt on the demo cut the F_Pi error
     16.5-fold (7.9e-8 at 20 ms, 4.8e-9 at 10 ms).
     """
@@ -409,7 +409,7 @@ def test_garbage_cached_library_is_rebuilt(demo_flight, demo_preset, tmp_path, m
 _REBUILD_SCRIPT = textwrap.dedent(
     """
     from cop_app.config import load_preset
-    from cop_app.flight import CompiledFlight
+    from cop_app.core.flight import CompiledFlight
     first = CompiledFlight(load_preset("demo"))
     second = CompiledFlight(load_preset("demo"))
     print(first.build.mode, second.build.mode)
@@ -430,7 +430,7 @@ _TRUNCATED_SCRIPT = textwrap.dedent(
     import os, sys
     from pathlib import Path
     from cop_app.config import load_preset
-    from cop_app.flight import CompiledFlight, FlightStructure
+    from cop_app.core.flight import CompiledFlight, FlightStructure
     preset = load_preset("demo")
     build = CompiledFlight(preset).build  # valid libraries of this interpreter's code
     good = build.libraries

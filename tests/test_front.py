@@ -1,4 +1,4 @@
-"""The front's headless core (cop_app.front): grid, nearest-first order, nearest point, the achievement
+"""The front's headless core (cop_app.planning.front): grid, nearest-first order, nearest point, the achievement
 function against closed forms on concave fronts, hypervolume, the front CSV."""
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import optimize as sopt
 
-from cop_app import front
 from cop_app.config import PresetError
-from cop_app.front_plots import hypervolume_figure, parallel_coordinates_figure
-from cop_app.optimize import Goal
+from cop_app.evaluation.front_plots import hypervolume_figure, parallel_coordinates_figure
+from cop_app.planning import front
+from cop_app.planning.optimize import Goal
 
 
 # ------------------------------------------------------------------------------- grid and order

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cop_app import front
 from cop_app.app.controller import AUTO_DEBOUNCE_S
 from cop_app.app.measure import CHROMIUM_ARGS
+from cop_app.planning import front
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cop_app import front
 from cop_app.cli import main
-from cop_app.store import ResultStore
+from cop_app.io.store import ResultStore
+from cop_app.planning import front
 
 
 def _sweep_ids(store_path: Path) -> set[int]:

@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from cop_app import front
 from cop_app.app.jobs import JobManager, JobSpec, SweepItem
+from cop_app.planning import front
 
 
 def work(key, seconds: float, *, cancel, emit) -> dict:

@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from cop_app import front
 from cop_app.app.controller import Studio
 from cop_app.app.front_sweep import FrontSweep
 from cop_app.app.jobs import JobManager
-from cop_app.store import ResultStore
+from cop_app.io.store import ResultStore
+from cop_app.planning import front
 
 
 def wait_for(predicate, timeout: float = 120.0, what: str = "condition") -> None:

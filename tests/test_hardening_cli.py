@@ -14,8 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from cop_app import cli, pipeline
+from cop_app import cli
 from cop_app.config import MAX_CAMPAIGN_TARGETS, PresetError, load_preset
+from cop_app.planning import pipeline
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -146,7 +147,7 @@ def test_over_budget_presets_are_refused_before_any_allocation(tmp_path):
 
 
 def test_campaign_entry_validates_its_arguments_before_running(tmp_path, capsys):
-    from cop_app import campaign
+    from cop_app.evaluation import campaign
 
     (tmp_path / "file").write_text("x")
     for argv, fragment in [
@@ -183,7 +184,7 @@ def test_store_check_repair_export_commands(tmp_path, capsys):
 
     import numpy as np
 
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     path = tmp_path / "s.sqlite"
     with ResultStore(path) as s:
@@ -239,7 +240,7 @@ def test_dashboard_worker_answers_an_identical_point_from_the_stored_points(tmp_
     import numpy as np
 
     from cop_app.app import workers
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     problem = pipeline.problem_for(load_preset("demo"))
     with ResultStore(tmp_path / "s.sqlite") as store:

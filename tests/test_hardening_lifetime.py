@@ -93,7 +93,7 @@ CAMPAIGN_PARENT = textwrap.dedent(
     """
     import multiprocessing, time
     from concurrent.futures import ProcessPoolExecutor
-    from cop_app import campaign
+    from cop_app.evaluation import campaign
     ctx = multiprocessing.get_context("spawn")
     ex = ProcessPoolExecutor(2, mp_context=ctx, initializer=campaign._init_worker, initargs=(ctx.Queue(),))
     # both workers past their initializer (it runs before a worker's first task; the import of the

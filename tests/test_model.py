@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cop_app import model, reference
-from cop_app.bezier import PiecewiseBezier
-from cop_app.controller import controller_function
-from cop_app.flight import FlightStructure, _closed_loop
+from cop_app.benchmark import reference
+from cop_app.core import model
+from cop_app.core.bezier import PiecewiseBezier
+from cop_app.core.controller import controller_function
+from cop_app.core.flight import FlightStructure, _closed_loop
 
 
 def _random_quats(n, seed=0):

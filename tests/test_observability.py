@@ -1,4 +1,4 @@
-"""E2LOG window Gramian (cop_app.observability) against independent oracles.
+"""E2LOG window Gramian (cop_app.core.observability) against independent oracles.
 
 Oracles: a linear system's exact Gramian (Van Loan's block exponential, cross-checked by
 ``scipy.integrate.quad_vec``), quadrature of the Taylor kernel, the Taylor series of the measured
@@ -17,9 +17,9 @@ import pytest
 from scipy.integrate import quad_vec, solve_ivp
 from scipy.linalg import expm
 
-from cop_app import observability as ob
 from cop_app.config import MetricOptions, VehicleParams
-from cop_app.model import NP, NU, NX, dynamics_function, hover_input, hover_state
+from cop_app.core import observability as ob
+from cop_app.core.model import NP, NU, NX, dynamics_function, hover_input, hover_state
 
 VEH = VehicleParams()
 MET = MetricOptions()

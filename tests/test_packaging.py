@@ -71,3 +71,26 @@ def test_wheel_carries_presets_and_mesh_and_runs_outside_the_checkout(tmp_path: 
     assert names_line.split() == sorted(Path(n).stem for n in shipped_presets)
     assert float(duration) == 6.0
     assert int(glb_size) == (REPO / "static" / "quadrotor.glb").stat().st_size
+
+
+def test_every_module_imports_and_every_package_ships() -> None:
+    """Each module of the package imports, and every folder with an ``__init__.py`` is listed in
+    pyproject's ``packages`` (setuptools' ``packages.find`` cannot coexist with the package-dir
+    mapping that ships presets/, static/ and vehicles/ inside the wheel, so the list is explicit)."""
+    import importlib
+    import pkgutil
+    import tomllib
+
+    import cop_app
+
+    names = [m.name for m in pkgutil.walk_packages(cop_app.__path__, "cop_app.")]
+    for name in names:
+        importlib.import_module(name)
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {
+        "cop_app." + ".".join(p.parent.relative_to(REPO / "cop_app").parts)
+        for p in (REPO / "cop_app").rglob("__init__.py")
+        if p.parent != REPO / "cop_app"
+    }
+    assert folders <= listed, f"not shipped: {sorted(folders - listed)}"
+    assert len(names) >= 30

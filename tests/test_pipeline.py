@@ -1,12 +1,12 @@
-r"""Tests of the COP planning pipeline (:mod:`cop_app.pipeline`, paper Sec. III-C) and of
-:func:`cop_app.optimize.optimize`, on the demo preset.
+r"""Tests of the COP planning pipeline (:mod:`cop_app.planning.pipeline`, paper Sec. III-C) and of
+:func:`cop_app.planning.optimize.optimize`, on the demo preset.
 
 One whole demo plan runs once per test session (fixture ``planned``) and every property is checked
 on it with values recomputed independently: objectives from the compiled flight at each returned
 point (``flight.objectives``), the nominal closed loop (``flight.nominal``: states ``Z`` (16, N+1),
 inputs ``U`` (4, N+1) in (rev/s)^2) against the target and against the rotor limits of
 :class:`cop_app.config.VehicleParams`, and the posterior filter's two inequalities from the
-Tchebycheff utility of :mod:`cop_app.tchebycheff`.
+Tchebycheff utility of :mod:`cop_app.planning.tchebycheff`.
 """
 
 from __future__ import annotations
@@ -20,12 +20,13 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
-from cop_app import envelope, pipeline
-from cop_app import tchebycheff as tch
 from cop_app.config import load_preset
-from cop_app.flight import get_flight
-from cop_app.optimize import STATUS_OK, Goal, optimize
-from cop_app.store import ResultStore
+from cop_app.core import envelope
+from cop_app.core.flight import get_flight
+from cop_app.io.store import ResultStore
+from cop_app.planning import pipeline
+from cop_app.planning import tchebycheff as tch
+from cop_app.planning.optimize import STATUS_OK, Goal, optimize
 
 SWEEP_WEIGHTS = ((0.6, 0.2, 0.2), (0.2, 0.6, 0.2), (0.2, 0.2, 0.6), (0.45, 0.45, 0.1))
 """Four (w_Pi, w_Theta, w_E2LOG) for the Pareto sweep."""
@@ -34,7 +35,7 @@ NON_DOMINATED_TOL = 0.01
 END_SLACK = 1e-3
 """Relative excess over ``end_tolerance_m`` the optimiser's feasibility test admits
 (``optimize._Evaluator._record``: ``end <= tol * (1 + 1e-3)``); measured: SIS ends 10.0008 mm from the
-target for a 10 mm tolerance. Not documented in :mod:`cop_app.optimize` (reported)."""
+target for a 10 mm tolerance. Not documented in :mod:`cop_app.planning.optimize` (reported)."""
 
 
 # ---------------------------------------------------------------------------------------------- fixtures

@@ -1,4 +1,4 @@
-"""Tests of the pure plot builders in ``cop_app.plots`` and of the generated quadrotor mesh."""
+"""Tests of the pure plot builders in ``cop_app.evaluation.plots`` and of the generated quadrotor mesh."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import plotly.graph_objects as go
 import plotly.io as pio
 import pytest
 
-from cop_app import plots
+from cop_app.evaluation import plots
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 GLB_PATH = REPO_ROOT / "static" / "quadrotor.glb"

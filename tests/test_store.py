@@ -28,7 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from cop_app.store import (
+from cop_app.io.store import (
     SCHEMA_VERSION,
     STORE_ENV_VAR,
     ResultStore,
@@ -296,7 +296,7 @@ KILLED_WRITER = textwrap.dedent(
     """
     import sys, time, pathlib
     import numpy as np
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     store = ResultStore(sys.argv[1])
     for i in range(5):
@@ -359,7 +359,7 @@ REPEATED_WRITER = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from cop_app.store import ResultStore
+    from cop_app.io.store import ResultStore
 
     store = ResultStore(sys.argv[1])
     for i in range(int(sys.argv[2])):
@@ -561,7 +561,7 @@ def test_corrupt_stage_row_raises_naming_the_stage(
     with sqlite3.connect(store.path) as raw:
         raw.execute(f"UPDATE stages SET {column} = ? WHERE stage = 'sis'", (bad,))
     raw.close()
-    with caplog.at_level(logging.ERROR, logger="cop_app.store"), pytest.raises(StoreError, match=f"'sis'.*{KEY}"):
+    with caplog.at_level(logging.ERROR, logger="cop_app.io.store"), pytest.raises(StoreError, match=f"'sis'.*{KEY}"):
         store.get_stage(KEY, "sis")
     assert any("'sis'" in r.getMessage() for r in caplog.records)
     assert store.list_stages(KEY) == ["cop", "sis"]  # still listed, still in the file
@@ -573,7 +573,7 @@ def test_corrupt_point_is_skipped_by_list_points(store: ResultStore, caplog: pyt
     with sqlite3.connect(store.path) as raw:
         raw.execute("UPDATE points SET doc = ? WHERE id = ?", (b"\x00garbage", ids[1]))
     raw.close()
-    with caplog.at_level(logging.WARNING, logger="cop_app.store"):
+    with caplog.at_level(logging.WARNING, logger="cop_app.io.store"):
         listed = store.list_points(KEY)
     assert [p["id"] for p in listed] == [ids[0], ids[2]]
     assert any(r.levelno == logging.WARNING and f"point {ids[1]}" in r.getMessage() for r in caplog.records)

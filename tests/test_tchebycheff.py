@@ -1,4 +1,4 @@
-r"""Tests of the Augmented Weighted Tchebycheff scalarisation (:mod:`cop_app.tchebycheff`).
+r"""Tests of the Augmented Weighted Tchebycheff scalarisation (:mod:`cop_app.planning.tchebycheff`).
 
 The oracle front is concave, where the paper says the linear scalarisation (LSP) fails (Sec. III-B):
 
@@ -35,8 +35,8 @@ import math
 import numpy as np
 import pytest
 
-from cop_app import tchebycheff as tch
 from cop_app.config import PresetError
+from cop_app.planning import tchebycheff as tch
 
 THETA = np.linspace(0.0, math.pi / 2, 2001)  # grid step 7.9e-4 rad
 FRONT = np.column_stack([np.cos(THETA), np.sin(THETA), np.full(THETA.size, 3.0)])

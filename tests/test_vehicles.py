@@ -2,7 +2,7 @@
 
 Oracles: the wrench of every rotor summed as r_i x F_i from positions written out here (not the module's
 geometry table), closed-form hover inputs, and SciPy DOP853 flights of the NumPy closed loop of
-:mod:`cop_app.reference` for the step responses.
+:mod:`cop_app.benchmark.reference` for the step responses.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from cop_app import config, model, reference
-from cop_app.bezier import PiecewiseBezier
+from cop_app import config
+from cop_app.benchmark import reference
 from cop_app.config import (
     ControllerGains,
     PresetError,
@@ -26,8 +26,10 @@ from cop_app.config import (
     load_vehicle,
     preset_from_dict,
 )
-from cop_app.controller import controller_function
-from cop_app.flight import FlightStructure, _closed_loop
+from cop_app.core import model
+from cop_app.core.bezier import PiecewiseBezier
+from cop_app.core.controller import controller_function
+from cop_app.core.flight import FlightStructure, _closed_loop
 
 A = 0.046 / math.sqrt(2.0)
 CRAZYFLIE_ROTORS = np.array([[A, -A, 0.0], [-A, -A, 0.0], [-A, A, 0.0], [A, A, 0.0]])

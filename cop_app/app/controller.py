@@ -1,7 +1,7 @@
 """The dashboard's actions: every user request, and where each job's results go.
 
 :class:`Studio` owns the server-wide :class:`~cop_app.app.state.AppState`, the
-:class:`~cop_app.app.jobs.JobManager` and the :class:`~cop_app.store.ResultStore`. A user action
+:class:`~cop_app.app.jobs.JobManager` and the :class:`~cop_app.io.store.ResultStore`. A user action
 (plan, compute a point, select, cancel, change preset or target) is one method; numerical work is
 submitted to the worker pool, and its results come back through the job callbacks, which write
 the store (only this process writes it) and then the state, and finally tell the listeners
@@ -24,7 +24,6 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from cop_app import pipeline, tchebycheff
 from cop_app.app import workers as worker_fns
 from cop_app.app.access import checked_number, checked_target
 from cop_app.app.jobs import JobEvent, JobManager, JobSpec
@@ -37,9 +36,10 @@ from cop_app.app.state import (
     simplex_rescale,
 )
 from cop_app.config import PresetError, available_presets, load_preset
-from cop_app.pipeline import STAGES, PlanResult, StageResult
-from cop_app.plots import kind_label
-from cop_app.store import ResultStore, StoreError
+from cop_app.evaluation.plots import kind_label
+from cop_app.io.store import ResultStore, StoreError
+from cop_app.planning import pipeline, tchebycheff
+from cop_app.planning.pipeline import STAGES, PlanResult, StageResult
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,7 @@ class Studio:
     Args:
         preset: preset to load first (a name from ``presets/``).
         workers: processes of the worker pool.
-        store: result store file (``None``: :func:`cop_app.store.default_store_path`).
+        store: result store file (``None``: :func:`cop_app.io.store.default_store_path`).
         warm_up: start the workers right away and load the compiled flight in them.
     """
 
@@ -251,7 +251,7 @@ class Studio:
     @staticmethod
     def _compiled(problem) -> bool:
         """Whether the compiled flight library of the problem's structure is cached."""
-        from cop_app.flight import FlightStructure, library_paths
+        from cop_app.core.flight import FlightStructure, library_paths
 
         return all(p.is_file() for p in library_paths(FlightStructure(problem).structure_key()).values())
 
@@ -669,7 +669,7 @@ class Studio:
 
     def request_export(self, name: str, fmt: str, deliver: Callable[[str, bytes], None]) -> bool:
         """The file of trajectory ``name`` in ``fmt`` ("csv" or "poly"), delivered to ``deliver``."""
-        from cop_app.export import FORMATS
+        from cop_app.io.export import FORMATS
 
         if fmt not in FORMATS:
             self._fail(f"export: format {str(fmt)[:20]!r} is not allowed; expected one of {', '.join(FORMATS)}")

@@ -8,7 +8,7 @@
   computed point and the hypervolume history.
 
 The panels only read :class:`~cop_app.app.front_sweep.FrontNavigator` (``studio.front``) and the
-state; the figures come from :mod:`cop_app.front_plots`.
+state; the figures come from :mod:`cop_app.evaluation.front_plots`.
 """
 
 from __future__ import annotations
@@ -18,9 +18,10 @@ import math
 import numpy as np
 import viser
 
-from cop_app import front, front_plots
 from cop_app.app.panels import Panel, _empty_figure, _user
-from cop_app.plots import kind_label
+from cop_app.evaluation import front_plots
+from cop_app.evaluation.plots import kind_label
+from cop_app.planning import front
 
 DENSITIES = {
     "off": None,

@@ -2,7 +2,7 @@
 
 :class:`FrontSweep` (headless; ``cop-app front`` and the dashboard) turns a finished plan into a
 :meth:`~cop_app.app.jobs.JobManager.start_sweep` over the simplex grid of weights
-(:func:`cop_app.front.simplex_grid`), nearest-first from the given weights. Each item, when it
+(:func:`cop_app.planning.front.simplex_grid`), nearest-first from the given weights. Each item, when it
 starts, reads the store: a grid point already computed for the same ρ (by an earlier sweep, a
 user, or the SIS stage) is skipped, so a sweep answers from the store and resumes after a kill;
 otherwise it runs ``workers.run_point`` (the point is warm-started from the computed point best
@@ -25,12 +25,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cop_app import front, pipeline
 from cop_app.app import workers as worker_fns
 from cop_app.app.jobs import JobManager, JobSpec, SweepItem, SweepStatus
 from cop_app.config import PresetError, preset_from_dict
-from cop_app.optimize import Cancelled
-from cop_app.pipeline import PlanResult, StageResult
+from cop_app.planning import front, pipeline
+from cop_app.planning.optimize import Cancelled
+from cop_app.planning.pipeline import PlanResult, StageResult
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +125,7 @@ def reference_point(
         rho: augmentation (default ``planning.rho``).
         points: stored point payloads (warm starts).
     """
-    from cop_app import tchebycheff as tch
+    from cop_app.planning import tchebycheff as tch
 
     problem = result.preset
     rho = tch.validate_rho(problem.planning.rho if rho is None else rho)
@@ -185,7 +185,7 @@ class FrontSweep:
         on_finished: Callable[[SweepStatus], None] | None = None,
     ) -> SweepStatus:
         """Start the sweep of ``plan``'s problem (replacing a running one); returns its live status."""
-        from cop_app import tchebycheff as tch
+        from cop_app.planning import tchebycheff as tch
 
         problem, key = plan.preset, plan.problem_key
         rho = tch.validate_rho(problem.planning.rho if rho is None else rho)

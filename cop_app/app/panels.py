@@ -7,7 +7,7 @@ when one of the panel's ``parts`` changed. Callbacks caused by the server itself
 (``event.client is None``) are ignored, so drawing never triggers actions. Every control carries a
 tooltip (``hint=``) and every number its unit.
 
-Nothing here computes: tables and figures are built from results with :mod:`cop_app.plots`.
+Nothing here computes: tables and figures are built from results with :mod:`cop_app.evaluation.plots`.
 """
 
 from __future__ import annotations
@@ -24,14 +24,14 @@ import numpy as np
 import viser
 from viser import _messages
 
-from cop_app import plots
-from cop_app import tchebycheff as tch
 from cop_app.app.controller import TARGET_FIELDS, TARGET_UNITS, Studio, infeasible_reason
 from cop_app.app.scene import TUBE_MAX_RADIUS_M, SceneView, lambda_scale
 from cop_app.app.state import RHO_LOG10_RANGE, AppState
 from cop_app.config import available_presets
-from cop_app.optimize import STATUS_OK
-from cop_app.pipeline import SINGLE_STAGES, STAGES
+from cop_app.evaluation import plots
+from cop_app.planning import tchebycheff as tch
+from cop_app.planning.optimize import STATUS_OK
+from cop_app.planning.pipeline import SINGLE_STAGES, STAGES
 
 OBJECTIVES = ("F_Π [m·s]", "F_Θ [(rev/s)²·s]", "F_E2LOG [–]")
 WEIGHT_LABELS = ("w_Π", "w_Θ", "w_E2LOG")

@@ -7,7 +7,7 @@ z up) is posed by the flown state, position ``r`` [m] and quaternion ``q_wxyz`` 
 is also viser's convention.
 
 * Curve per trajectory: the nominal closed-loop position, coloured by kind
-  (:func:`cop_app.plots.kind_color`).
+  (:func:`cop_app.evaluation.plots.kind_color`).
 * Sensitivity tube around the selected trajectory: rings of radius ``‖Π_r D‖_F · σ`` [m] (the
   position deviation to first order when each parameter is off by the relative level σ).
 * Observability: the selected curve drawn again with one colour per E2LOG window from
@@ -25,9 +25,9 @@ import time
 import numpy as np
 import viser
 
-from cop_app import tchebycheff as tch
 from cop_app.config import data_dir
-from cop_app.plots import kind_color, kind_label
+from cop_app.evaluation.plots import kind_color, kind_label
+from cop_app.planning import tchebycheff as tch
 
 log = logging.getLogger(__name__)
 GLB_PATH = data_dir("static") / "quadrotor.glb"

@@ -5,7 +5,7 @@ workers deliver them) and the user's *choices* (preset, target, weights, ρ, sel
 nothing. Everything that changes it goes through :class:`cop_app.app.controller.Studio`, which
 takes :attr:`AppState.lock` and tells the drawing thread which parts to redraw.
 
-Names of trajectories follow :mod:`cop_app.plots`: the pipeline stages ``init``, ``pi``,
+Names of trajectories follow :mod:`cop_app.evaluation.plots`: the pipeline stages ``init``, ``pi``,
 ``theta``, ``e2log``, ``sis``, ``cop`` and user Pareto points ``point-<id>`` (the store's id).
 """
 
@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cop_app.config import Preset
-from cop_app.pipeline import COP_WEIGHTS, STAGES, PlanResult, StageResult
-from cop_app.plots import sort_kinds
+from cop_app.evaluation.plots import sort_kinds
+from cop_app.planning.pipeline import COP_WEIGHTS, STAGES, PlanResult, StageResult
 
 RHO_LOG10_RANGE = (-4.0, -2.0)
 """ρ slider range in log10 units: ρ ∈ [1e-4, 1e-2] (brief Sec. 6)."""

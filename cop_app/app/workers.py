@@ -18,9 +18,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cop_app import pipeline
 from cop_app.config import Preset, preset_from_dict
-from cop_app.optimize import Cancelled
+from cop_app.planning import pipeline
+from cop_app.planning.optimize import Cancelled
 
 Emit = Callable[[tuple], None]
 
@@ -31,7 +31,7 @@ PROGRESS_INTERVAL_S = 0.1
 
 
 class MemoryStore:
-    """The part of :class:`cop_app.store.ResultStore` that the pipeline uses, in memory.
+    """The part of :class:`cop_app.io.store.ResultStore` that the pipeline uses, in memory.
 
     Args:
         stages: stage payloads already known (name -> ``StageResult.to_payload()``).
@@ -86,8 +86,8 @@ def trajectory_payload(problem: Preset, z) -> dict:
         ``p_c (1 + mc_delta)``, ``mc_delta`` (K, 2), drawn at level ``mc_level`` (the preset's
         largest evaluation level).
     """
-    from cop_app import evaluation
-    from cop_app.flight import get_flight
+    from cop_app.core.flight import get_flight
+    from cop_app.evaluation import monte_carlo as evaluation
 
     z = np.asarray(z, dtype=float)
     start = np.asarray(problem.trajectory.start, dtype=float)
@@ -119,7 +119,7 @@ def warmup(problem_dict: dict, *, cancel, emit) -> dict:
 
     Never builds a library (a build takes a minute; the first real job does it).
     """
-    from cop_app.flight import FlightStructure, get_flight, library_paths
+    from cop_app.core.flight import FlightStructure, get_flight, library_paths
 
     t0 = time.perf_counter()
     problem = preset_from_dict(problem_dict)
@@ -227,7 +227,9 @@ def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
 
     Emits ``("evaluation", name, payload)`` as each one finishes; checks ``cancel`` in between.
     """
-    from cop_app import evaluation  # workers only: the server never imports the EKF and scipy.stats
+    from cop_app.evaluation import (
+        monte_carlo as evaluation,  # workers only: the server never imports the EKF and scipy.stats
+    )
 
     problem = preset_from_dict(problem_dict)
     target = problem.trajectory.resolved_target()
@@ -243,7 +245,7 @@ def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
 
 def run_export(problem_dict: dict, z, fmt: str, label: str, *, cancel, emit) -> dict:
     """A trajectory file (``export.export_trajectory``): ``{"status", "filename", "data"}``."""
-    from cop_app import export
+    from cop_app.io import export
 
     problem = preset_from_dict(problem_dict)
     start = np.asarray(problem.trajectory.start, dtype=float)

@@ -13,11 +13,11 @@ number written with Python's shortest round-trip ``repr`` (lossless). No comment
 * Reference columns: the flat outputs :math:`\sigma = (x, y, z, \psi)` of the piecewise Bézier curve (paper
   Sec. II-C) and their time derivatives :math:`\sigma^{(k)}(t_k)`, :math:`k = 0..2` for all four and :math:`k = 3`
   (jerk) for the positions, evaluated exactly at any rate.
-* Flatness columns (:mod:`cop_app.flatness`): the attitude the Lee controller aims for at zero tracking error
+* Flatness columns (:mod:`cop_app.core.flatness`): the attitude the Lee controller aims for at zero tracking error
   (quaternion ``q*_d``), the body rates ``w*_d_rad_s`` it implies and the collective thrust ``thrust_d_n`` =
   :math:`m \|\ddot r_d + g e_3\|`: what ``cmdFullState`` and other full-state set-points take.
 * Flight columns: the nominal closed loop (plant and Lee controller at the nominal :math:`(k_f, k_m)`, brief
-  Sec. 3 and 5) integrated by the fixed-step RK4 of :mod:`cop_app.flight` (step :math:`\Delta t`), resampled by
+  Sec. 3 and 5) integrated by the fixed-step RK4 of :mod:`cop_app.core.flight` (step :math:`\Delta t`), resampled by
   linear interpolation between RK4 samples,
 
   .. math::
@@ -32,11 +32,11 @@ number written with Python's shortest round-trip ``repr`` (lossless). No comment
 
   so the RK4 samples are reproduced exactly. Rotor speeds are :math:`\omega_i = \operatorname{sign}(u_i)
   \sqrt{|u_i|}` [rev/s] of the interpolated squared speeds :math:`u_i`. With a time scale other than 1 the
-  closed loop is flown again on the scaled reference by :func:`cop_app.reference.simulate_scipy`'s NumPy
+  closed loop is flown again on the scaled reference by :func:`cop_app.benchmark.reference.simulate_scipy`'s NumPy
   closed loop and SciPy's DOP853 (rtol 1e-9), since a slower or faster reference is a different flight.
 
 **Polynomial CSV** (``fmt="poly"``): the piecewise-polynomial format of Crazyswarm's ``uav_trajectory.py``,
-crazyswarm2 and ``uav_trajectories``: header :data:`cop_app.bezier.POLY_CSV_HEADER`, one row per Bézier piece
+crazyswarm2 and ``uav_trajectories``: header :data:`cop_app.core.bezier.POLY_CSV_HEADER`, one row per Bézier piece
 with its duration and the power-basis coefficients in local time :math:`\tau = t - t_i \in [0, h]`,
 :math:`\sigma_d(t) = \sum_{j=0}^{7} c_{i,d,j}\, \tau^j`, no comment lines. A one-piece curve is split exactly
 at its middle into two pieces (Crazyswarm's loader reads a one-row file as a 1-D array and fails), or refused
@@ -52,14 +52,14 @@ flown again.
 
 Frames: world frame z up (gravity along :math:`-e_3`); quaternions Hamilton, rotating body vectors into the
 world frame (:math:`v_\text{world} = R(q)\, v_\text{body}`); body rates in the body frame; rotors numbered as in
-the vehicle's layout (:mod:`cop_app.model`).
+the vehicle's layout (:mod:`cop_app.core.model`).
 
 **Feasibility** (:func:`feasibility_report`): speed, acceleration, collective thrust, rotor speeds, tilt, body
 rates and the lowest z of the exported reference (flatness) *and* its nominal flight, against the preset's
 ``[envelope]`` limits and the vehicle's rotor limits; each with value, limit, margin and where it peaks.
 
-This module is application code: it reads the compiled flight through :func:`cop_app.flight.get_flight` and the
-curve through :class:`cop_app.flight.FlightStructure`, and writes nothing to disk itself.
+This module is application code: it reads the compiled flight through :func:`cop_app.core.flight.get_flight` and the
+curve through :class:`cop_app.core.flight.FlightStructure`, and writes nothing to disk itself.
 """
 
 from __future__ import annotations
@@ -76,10 +76,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cop_app.bezier import N_DIM, POLY_CSV_DEGREE, POLY_CSV_HEADER, PiecewiseBezier, polynomial_rows
 from cop_app.config import MODEL_VERSION, Preset
-from cop_app.flatness import FlatState, flat_state_of_curve
-from cop_app.flight import FlightStructure, get_flight
+from cop_app.core.bezier import N_DIM, POLY_CSV_DEGREE, POLY_CSV_HEADER, PiecewiseBezier, polynomial_rows
+from cop_app.core.flatness import FlatState, flat_state_of_curve
+from cop_app.core.flight import FlightStructure, get_flight
 
 SAMPLED_FORMAT = "cop-sampled-trajectory/2"
 """Value of the ``format`` metadata entry of the sampled CSV; bumped when its columns or meaning change."""
@@ -363,13 +363,13 @@ def _flight_rk4(preset: Preset, structure: FlightStructure, z, start, target, t:
 
 
 class PolynomialCurve:
-    """A :class:`~cop_app.bezier.PiecewiseBezier` as a SciPy ``PPoly`` (same values; evaluated ~100x faster per
+    """A :class:`~cop_app.core.bezier.PiecewiseBezier` as a SciPy ``PPoly`` (same values; evaluated ~100x faster per
     call, for ODE right-hand sides). Duck-types ``evaluate(t, order) -> (M, 4)``."""
 
     def __init__(self, curve: PiecewiseBezier):
         from scipy.interpolate import PPoly
 
-        from cop_app.bezier import to_power_basis
+        from cop_app.core.bezier import to_power_basis
 
         coeffs = to_power_basis(curve)  # (n, d + 1, 4), tau^j
         self.duration_s = curve.duration_s
@@ -387,7 +387,7 @@ def _flight_scipy(preset: Preset, curve: PiecewiseBezier, start: np.ndarray, t: 
     """The nominal closed loop on a (time-scaled) curve, flown by the NumPy closed loop and DOP853."""
     from scipy.integrate import solve_ivp
 
-    from cop_app import reference
+    from cop_app.benchmark import reference
 
     rhs, control = reference.closed_loop_rhs(preset, PolynomialCurve(curve), preset.vehicle.p_nominal)
     sol = solve_ivp(
@@ -407,7 +407,7 @@ def _flight_scipy(preset: Preset, curve: PiecewiseBezier, start: np.ndarray, t: 
     v = preset.vehicle
     source = (
         f"nominal closed loop (plant and Lee controller at kf = {v.kf!r}, km = {v.km!r}) on the time-scaled "
-        "reference, NumPy closed loop of cop_app.reference integrated by SciPy DOP853 (rtol 1e-9, atol 1e-11)"
+        "reference, NumPy closed loop of cop_app.benchmark.reference integrated by SciPy DOP853 (rtol 1e-9, atol 1e-11)"
     )
     return states, u, source
 
@@ -693,8 +693,8 @@ def feasibility_report(
 
 # ---------------------------------------------------------------------------------------------- sampled CSV
 def _measured_envelope(preset: Preset, z, start, target) -> dict[str, float]:
-    """The measured envelope of the plan's nominal flight and its reference (:func:`cop_app.envelope.measure`)."""
-    from cop_app import envelope
+    """The measured envelope of the plan's nominal flight and its reference (:func:`cop_app.core.envelope.measure`)."""
+    from cop_app.core import envelope
 
     nominal = get_flight(preset).nominal(z, start, target)
     curve = FlightStructure(preset).curve(z, start, target)
@@ -824,7 +824,7 @@ def sampled_table(
         rate_hz: sample rate [Hz] in [1, 1000] (overrides ``options.rate_hz``).
         options: offset, time scale, yaw and quaternion conventions.
         envelope: the result's measured envelope (``OptimizationResult.envelope``) for the metadata; measured
-            here when omitted and :mod:`cop_app.envelope` exists.
+            here when omitted and :mod:`cop_app.core.envelope` exists.
 
     Returns:
         ``(table (M, 41) in sampled_columns(options.quaternion) order, metadata {key: JSON value})``.
@@ -965,7 +965,7 @@ def polynomial_csv(
         options: offset and time scale (applied to the coefficients exactly); ``single_piece`` for one-piece curves.
 
     Returns:
-        Header :data:`cop_app.bezier.POLY_CSV_HEADER`, then one row per piece: ``duration [s], x^0..x^7,
+        Header :data:`cop_app.core.bezier.POLY_CSV_HEADER`, then one row per piece: ``duration [s], x^0..x^7,
         y^0..y^7, z^0..z^7, yaw^0..yaw^7`` (coefficient of :math:`\\tau^j` in m/s^j or rad/s^j). No comments.
 
     Raises:

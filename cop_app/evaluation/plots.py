@@ -40,7 +40,7 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from cop_app import tchebycheff as tch
+from cop_app.planning import tchebycheff as tch
 
 __all__ = [
     "AXIS_TITLES",
@@ -570,7 +570,7 @@ def pareto_figure(
         one trace "Pareto points (id)" with every user point (a circle in its own colour, its id
         as text), then the utopia and nadir traces. ``customdata[i]`` is the i-th point's ``id``
         (None without one); hover shows the label, w, ρ and all three objectives with units. A point
-        dominated by another point of ``points`` (:func:`cop_app.tchebycheff.dominators`) is drawn
+        dominated by another point of ``points`` (:func:`cop_app.planning.tchebycheff.dominators`) is drawn
         open and its hover names the dominating points.
 
     Raises:

@@ -5,7 +5,7 @@ plots do; NaN (a diverged flight, a failed EKF run) is counted and left out. Med
 ``numpy.median`` / ``numpy.percentile`` (linear interpolation).
 
 **COP: accepted only.** The kind ``cop`` pools the targets whose a_COP the posterior filter accepted
-(:attr:`cop_app.campaign.CampaignEntry.cop_accepted`). The rejected a_COP are the kind
+(:attr:`cop_app.evaluation.campaign.CampaignEntry.cop_accepted`). The rejected a_COP are the kind
 :data:`COP_REJECTED` ("COP (rejected)"), reported beside with their count and drawn as hollow boxes;
 they take no part in the findings.
 
@@ -34,7 +34,7 @@ Findings (brief Sec. 8) and their claims:
   the relative spread of the four kinds' medians :math:`s(\sigma) = (\max_k m_k - \min_k m_k) /
   \operatorname{mean}_k m_k` at the smallest and the largest level > 0.
 
-U_SIS is :func:`cop_app.campaign.u_sis` (w = (1/2, 1/2, 0), ρ = 1e-4, the target's utopia and nadir);
+U_SIS is :func:`cop_app.evaluation.campaign.u_sis` (w = (1/2, 1/2, 0), ρ = 1e-4, the target's utopia and nadir);
 the U_SIS history of a run is that function applied to each evaluation's (F_Π, F_Θ, F_E2LOG).
 """
 
@@ -51,10 +51,10 @@ import numpy as np
 import plotly.graph_objects as go
 from scipy import stats as sps
 
-from cop_app import plots
+from cop_app.evaluation import plots
 
 if TYPE_CHECKING:
-    from cop_app.campaign import CampaignEntry, CampaignResult
+    from cop_app.evaluation.campaign import CampaignEntry, CampaignResult
 
 __all__ = [
     "CLAIMS",
@@ -261,7 +261,7 @@ def u_sis_history(entry: CampaignEntry, stage: str) -> np.ndarray:
 
 
 def convergence_histories(entries: Sequence[CampaignEntry]) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Input of :func:`cop_app.plots.convergence_figure` (paper Fig. 3): for the SIS, E2LOG and COP runs,
+    """Input of :func:`cop_app.evaluation.plots.convergence_figure` (paper Fig. 3): for the SIS, E2LOG and COP runs,
     per target ``{"sis": U_SIS history, "e2log": F_E2LOG history}`` (COP runs also ``"cop"``: U_COP)."""
     out: dict[str, list[dict[str, np.ndarray]]] = {"sis": [], "e2log": [], "cop": []}
     for e in entries:
@@ -278,9 +278,9 @@ def convergence_histories(entries: Sequence[CampaignEntry]) -> dict[str, list[di
 
 def pareto_points(entries: Sequence[CampaignEntry]) -> list[dict]:
     """Every stage of every target in normalised objectives :math:`(F - F^O) / |F^N - F^O|`
-    (utopia at 0, nadir at 1), for :func:`cop_app.plots.pareto_figure`; a rejected a_COP is the kind
+    (utopia at 0, nadir at 1), for :func:`cop_app.evaluation.plots.pareto_figure`; a rejected a_COP is the kind
     "COP (rejected)"."""
-    from cop_app import tchebycheff as tch
+    from cop_app.planning import tchebycheff as tch
 
     pts = []
     for e in entries:
@@ -626,7 +626,7 @@ def findings(entries: Sequence[CampaignEntry]) -> list[Finding]:
 
 def per_target_rows(entries: Sequence[CampaignEntry]) -> list[dict]:
     """One row per target: INIT seed, COP verdict and message, COP's change against INIT, its distance
-    from a_INIT (:func:`cop_app.campaign.distance_from_init`), the F1 indicators, and per paper kind
+    from a_INIT (:func:`cop_app.evaluation.campaign.distance_from_init`), the F1 indicators, and per paper kind
     (COP whether accepted or not) the median tracking error per level and the median final relative std."""
     rows = []
     for e in entries:
@@ -895,7 +895,7 @@ def _figures(entries: Sequence[CampaignEntry]) -> list[tuple[str, go.Figure]]:
 
 def build_report(result: CampaignResult) -> str:
     """The campaign's self-contained HTML page: setup, findings F1-F5 with their rules and intervals,
-    statistics, the per-target table, Figs. 3-5 and the Pareto scatter (:func:`cop_app.plots.figure_to_html`)."""
+    statistics, the per-target table, Figs. 3-5 and the Pareto scatter (:func:`cop_app.evaluation.plots.figure_to_html`)."""
     entries = result.entries
     found = result.findings if result.findings else findings(entries)
     setup = "<h2>Setup</h2>" + _table(["", ""], _setup_rows(result), "setup")

@@ -6,7 +6,7 @@ r"""Evaluation of planned trajectories (paper Sec. IV-B; brief Sec. 8).
   positional mean integral error norm :math:`\frac1T \int_0^T \|r(t) - r_d(t)\| dt`.
   All flights of one level are one call of the compiled, batched function.
 * **Estimation** (paper Fig. 5): a closed-loop flight at the true parameters, then
-  ``estimation.runs`` EKF runs (:mod:`cop_app.estimator`) with initial guesses
+  ``estimation.runs`` EKF runs (:mod:`cop_app.estimation.estimator`) with initial guesses
   :math:`p (1 + U(-0.3, 0.3))`; metric: final relative standard deviation of kf and km.
 
 Results are plain dataclasses with a status; a diverging flight is counted and reported, not
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cop_app import estimator
 from cop_app.config import Preset
-from cop_app.flight import get_flight
+from cop_app.core.flight import get_flight
+from cop_app.estimation import estimator
 
 DIVERGED_ERROR_M = 10.0
 """A flight whose position error exceeds this (or is not finite) counts as diverged."""

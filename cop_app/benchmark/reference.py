@@ -1,8 +1,8 @@
 """A plain-NumPy closed loop integrated by SciPy: the paper's stack (NumPy right-hand side,
 ``solve_ivp`` from the Dormand-Prince family) and an independent oracle for the CasADi core.
 
-It re-implements the model (:mod:`cop_app.model`) and the Lee controller
-(:mod:`cop_app.controller`) line by line in NumPy, so a test that compares both catches a slip
+It re-implements the model (:mod:`cop_app.core.model`) and the Lee controller
+(:mod:`cop_app.core.controller`) line by line in NumPy, so a test that compares both catches a slip
 in either. Sensitivities here are by finite differences of whole flights (as a gradient-free
 planner over this stack would need).
 """
@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from cop_app.bezier import PiecewiseBezier
 from cop_app.config import Preset
-from cop_app.model import rotor_geometry
+from cop_app.core.bezier import PiecewiseBezier
+from cop_app.core.model import rotor_geometry
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:

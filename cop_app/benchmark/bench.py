@@ -72,9 +72,12 @@ def _fmt(s: float | None) -> str:
 def run_benchmarks(
     preset: str = "paper", json_path: str | None = None, quick: bool = False, build: bool = False
 ) -> int:
-    from cop_app import estimator, evaluation, pipeline, reference
+    from cop_app.benchmark import reference
     from cop_app.config import load_preset
-    from cop_app.flight import CompiledFlight, cache_dir, get_flight
+    from cop_app.core.flight import CompiledFlight, cache_dir, get_flight
+    from cop_app.estimation import estimator
+    from cop_app.evaluation import monte_carlo as evaluation
+    from cop_app.planning import pipeline
 
     rep = _Report()
     base = load_preset(preset)
@@ -204,7 +207,7 @@ def run_benchmarks(
             f"{full.result.wall_time_s:.1f} s)",
         )
         # COBYLA on the same COP problem and limits, from the same start
-        from cop_app.optimize import Goal, optimize
+        from cop_app.planning.optimize import Goal, optimize
 
         goal = Goal(
             "tchebycheff",

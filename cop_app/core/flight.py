@@ -19,7 +19,7 @@ continuous sensitivity ODE of the brief as dt → 0. The objectives (paper Eqs. 
 with the **position rows** ``Pi_r`` only, trapezoidal quadrature over the RK4 samples, and
 ``D = diag(p_c)`` (relative sensitivities, the default; a documented deviation from the paper's
 raw units, where d r/d kf ≈ 1e4 would swamp d r/d km ≈ 1e-4) or ``D = I`` (``raw``).
-F_E2LOG (see :mod:`cop_app.observability`) sums the window Gramians at the nominal states.
+F_E2LOG (see :mod:`cop_app.core.observability`) sums the window Gramians at the nominal states.
 
 Decision vector (optimiser's ``z``): the interior way-points ``a`` (:class:`DecisionLayout`,
 48 numbers for the paper) followed by a 3-vector ``end_offset`` that moves the final way-point's
@@ -48,11 +48,11 @@ import casadi as ca
 import numpy as np
 import platformdirs
 
-from cop_app import envelope, observability
-from cop_app.bezier import DecisionLayout, PiecewiseBezier, control_points_from_waypoints
 from cop_app.config import MODEL_VERSION, Preset
-from cop_app.controller import NREF, lee_control
-from cop_app.model import NP, NU, NX, dynamics
+from cop_app.core import envelope, observability
+from cop_app.core.bezier import DecisionLayout, PiecewiseBezier, control_points_from_waypoints
+from cop_app.core.controller import NREF, lee_control
+from cop_app.core.model import NP, NU, NX, dynamics
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ NZ = NX + 3
 """Closed-loop state: plant (13) + position integrator (3)."""
 N_CONSTRAINTS = 5
 """Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m),
-flight-envelope KS aggregate (<= 0 feasible; :mod:`cop_app.envelope`)."""
+flight-envelope KS aggregate (<= 0 feasible; :mod:`cop_app.core.envelope`)."""
 N_ENVELOPE = len(envelope.FAMILIES)
 """Envelope output: the true (not smoothed) largest normalised term of each family, -1 when off."""
 
@@ -655,7 +655,7 @@ class CompiledFlight:
         return res
 
     def envelope(self, z, start, target) -> dict[str, float]:
-        """Measured envelope of the nominal flight of z (:func:`cop_app.envelope.measure`)."""
+        """Measured envelope of the nominal flight of z (:func:`cop_app.core.envelope.measure`)."""
         return envelope.measure(self.preset, self.nominal(z, start, target), self.structure.curve(z, start, target))
 
     def perturbed(self, z, start, target, P: np.ndarray) -> dict[str, np.ndarray]:

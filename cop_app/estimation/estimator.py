@@ -6,7 +6,7 @@ coefficients ``p = (kf, km)``; its noise values are not published, so the defaul
 :class:`~cop_app.config.MetricOptions`, :class:`~cop_app.config.EstimationOptions`) are ours.
 
 **State.** The augmented state :math:`x_a = (r, v, q, \omega, k_f, k_m) \in \mathbb{R}^{15}` has
-the dynamics of :func:`cop_app.model.dynamics` and constant parameters,
+the dynamics of :func:`cop_app.core.model.dynamics` and constant parameters,
 :math:`\dot x_a = f_a(x_a, u) = (f(x, u, p), 0, 0)`. The covariance lives on the 14-dimensional
 *error state* (multiplicative attitude error, as in an MEKF)
 
@@ -122,8 +122,8 @@ import platformdirs
 from scipy.stats import chi2
 
 from cop_app.config import MODEL_VERSION, EstimationOptions, MetricOptions, VehicleParams
-from cop_app.flight import DEFAULT_CFLAGS, _compile_one, _library_intact
-from cop_app.model import NU, NX, dynamics, quat_multiply, specific_force_body
+from cop_app.core.flight import DEFAULT_CFLAGS, _compile_one, _library_intact
+from cop_app.core.model import NU, NX, dynamics, quat_multiply, specific_force_body
 
 NXA = NX + 2
 """Augmented state (r, v, q wxyz, omega, kf, km): 15."""
@@ -377,17 +377,18 @@ def _symbolic_functions(vehicle: VehicleParams, dt_s: float, substeps: int, p_re
 
 
 def cache_dir() -> Path:
-    """Compiled-library cache, shared with :mod:`cop_app.flight`: ``$COP_STUDIO_CACHE`` or the user cache."""
+    """Compiled-library cache, shared with :mod:`cop_app.core.flight`: ``$COP_STUDIO_CACHE`` or the user cache."""
     env = os.environ.get("COP_STUDIO_CACHE")
     return Path(env) if env else platformdirs.user_cache_path("cop-studio") / "casadi"
 
 
 def _source_hash() -> str:
     """Hash of the modules that shape the EKF's expression graph: an edit never reuses a stale library."""
-    here = Path(__file__).resolve().parent
+    from cop_app.core import model
+
     h = hashlib.sha256()
-    for name in ("estimator.py", "model.py"):
-        h.update((here / name).read_bytes())
+    for path in (Path(__file__), Path(model.__file__)):
+        h.update(path.resolve().read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -408,7 +409,7 @@ def _functions(vehicle: VehicleParams, dt_s: float, substeps: int, p_ref: tuple[
     and a C compiler exist, else CasADi's virtual machine (the whole filter about 2x slower).
 
     The libraries are built, checksummed and verified exactly like the flight libraries
-    (:mod:`cop_app.flight`: same compiler flags, a SHA-256 sidecar checked before ``dlopen``, so a
+    (:mod:`cop_app.core.flight`: same compiler flags, a SHA-256 sidecar checked before ``dlopen``, so a
     truncated file is rebuilt instead of killing the process with SIGBUS)."""
     if compiled:
         key = _library_key(vehicle, dt_s, substeps, p_ref)

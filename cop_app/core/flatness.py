@@ -2,7 +2,7 @@ r"""Differential flatness of the quadrotor: attitude, body rates and collective 
 
 The flat outputs :math:`\sigma = (x, y, z, \psi)` and their derivatives fix the state and the input of a
 quadrotor that follows the reference exactly (Mellinger & Kumar, ICRA 2011, Sec. III). This module uses the
-desired attitude of this code's Lee controller (:mod:`cop_app.controller`, brief Sec. 3) at zero tracking error,
+desired attitude of this code's Lee controller (:mod:`cop_app.core.controller`, brief Sec. 3) at zero tracking error,
 so the attitude here is the one the controller aims for:
 
 .. math::
@@ -155,7 +155,7 @@ def _flat_state(acc, jerk, yaw, yaw_rate, mass_kg: float, gravity_m_s2: float) -
 
 
 def flat_state_of_curve(curve, t: ArrayLike, *, mass_kg: float, gravity_m_s2: float) -> FlatState:
-    """:func:`flat_state` of a :class:`cop_app.bezier.PiecewiseBezier` (or anything with ``evaluate(t, order)``
+    """:func:`flat_state` of a :class:`cop_app.core.bezier.PiecewiseBezier` (or anything with ``evaluate(t, order)``
     returning (M, 4) derivatives of x, y, z, yaw) at times t (M,) [s]."""
     d1, d2, d3 = (curve.evaluate(t, order) for order in (1, 2, 3))
     d0 = curve.evaluate(t, 0)

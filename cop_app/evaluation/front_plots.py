@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import plotly.graph_objects as go
 
-from cop_app.front import FrontPoint
+from cop_app.planning.front import FrontPoint
 
 OBJECTIVE_AXES = (("F_Π [m s]", 0), ("F_Θ [(rev/s)² s]", 1), ("F_E2LOG [-]", 2))
 SELECTED_COLOR = "#d62728"

@@ -1,9 +1,9 @@
 r"""The paper's evaluation campaign (paper Sec. IV; brief Sec. 8): many targets, four trajectory kinds.
 
 For each of ``targets`` seeded targets :math:`P_T = (U(2,5), U(2,5), U(-0.5,1))` m, yaw 0 (the box is
-``trajectory.target_low/high`` of the preset), the whole COP pipeline runs (:func:`cop_app.pipeline.plan`:
+``trajectory.target_low/high`` of the preset), the whole COP pipeline runs (:func:`cop_app.planning.pipeline.plan`:
 INIT, the single objectives Π, Θ, E2LOG, then SIS and COP), and every stage's trajectory is evaluated
-(:func:`cop_app.evaluation.summary`): ``evaluation.flights`` perturbed closed-loop flights per level in
+(:func:`cop_app.evaluation.monte_carlo.summary`): ``evaluation.flights`` perturbed closed-loop flights per level in
 ``evaluation.levels`` (positional mean integral error norm :math:`\frac1T\int_0^T\|r-r_d\|\,dt`), and
 ``estimation.runs`` EKF runs (final relative standard deviation of kf, km). The paper's four kinds are
 INIT, SIS, E2LOG and COP; the Π- and Θ-optimal trajectories are evaluated as well (cheap) and reported
@@ -13,7 +13,7 @@ in the tables, never in the findings.
 as a dict and the target, runs the pipeline without a store and the evaluations, and returns a plain
 payload. Tasks run on a local ``ProcessPoolExecutor`` (``spawn``) or, with ``scheduler="tcp://HOST:PORT"``,
 on a Dask cluster (``distributed.Client(scheduler).get_executor()``); ``workers=0`` runs them in the
-calling process. Only the coordinating process writes the :class:`~cop_app.store.ResultStore`: per target,
+calling process. Only the coordinating process writes the :class:`~cop_app.io.store.ResultStore`: per target,
 in one transaction, every stage under the target's problem key (``pipeline.problem_for(preset,
 target).problem_key()``, the key the interactive app uses too) and the blob :data:`EVAL_BLOB` with the
 evaluations.
@@ -22,7 +22,7 @@ evaluations.
 (:func:`evaluation_key`), is loaded, not recomputed; a target killed mid-way left nothing and is computed
 again. Stages already in the store (e.g. planned in the app) are handed to the task and not re-optimised.
 
-**Statistics** (see :mod:`cop_app.report`) pool all flights (runs) of all targets per kind, as the
+**Statistics** (see :mod:`cop_app.evaluation.report`) pool all flights (runs) of all targets per kind, as the
 paper's box plots do. Diverged flights and failed EKF runs are NaN, counted and left out of the medians.
 
 Outputs in ``out_dir``: ``report.html``, ``results.json`` (setup, findings, per-target numbers),
@@ -39,7 +39,7 @@ same target planned in the app).
 
 **COP kinds.** Statistics of COP use the targets whose a_COP the posterior filter accepted; the rejected
 a_COP are evaluated too and reported beside them as ``cop_rejected`` ("COP (rejected)"), with their
-count, never in COP's numbers (:mod:`cop_app.report`). Per target the results give how far each stage's
+count, never in COP's numbers (:mod:`cop_app.evaluation.report`). Per target the results give how far each stage's
 point is from a_INIT (:func:`distance_from_init`).
 """
 
@@ -65,13 +65,14 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
-from cop_app import evaluation, pipeline
-from cop_app import tchebycheff as tch
 from cop_app.config import MODEL_VERSION, Preset, PresetError, check_target, load_preset, preset_from_dict
-from cop_app.store import ResultStore, StoreError
+from cop_app.evaluation import monte_carlo as evaluation
+from cop_app.io.store import ResultStore, StoreError
+from cop_app.planning import pipeline
+from cop_app.planning import tchebycheff as tch
 
 if TYPE_CHECKING:
-    from cop_app.report import Finding
+    from cop_app.evaluation.report import Finding
 
 __all__ = [
     "CAMPAIGN_KINDS",
@@ -109,7 +110,7 @@ CAMPAIGN_VERSION = 2
 """Bumped when the content of :data:`EVAL_BLOB` changes; part of :func:`evaluation_key`."""
 
 U_SIS_RHO = 1e-4
-"""ρ of U_SIS as the posterior filter measures it (:meth:`cop_app.pipeline.PlanResult.u_sis`)."""
+"""ρ of U_SIS as the posterior filter measures it (:meth:`cop_app.planning.pipeline.PlanResult.u_sis`)."""
 
 DASK_CONNECT_TIMEOUT_S = 30.0
 """How long to wait for a Dask scheduler before :class:`CampaignError`."""
@@ -176,11 +177,11 @@ def distance_from_init(flight, stages: Mapping[str, pipeline.StageResult]) -> di
     """Per stage: how far its point is from a_INIT and where in its run it was found.
 
     ``scaled``: ‖x − x_INIT‖₂ in the optimiser's variables scaled to [0, 1] over the admissible box
-    (:func:`cop_app.optimize.decision_bounds`; the box diagonal is √n); ``rms``: the same divided by
+    (:func:`cop_app.planning.optimize.decision_bounds`; the box diagonal is √n); ``rms``: the same divided by
     √n; ``iterate``: 1-based index of the evaluation in the stage's history that holds the point;
     ``evaluations``: the history's length.
     """
-    from cop_app.optimize import decision_bounds
+    from cop_app.planning.optimize import decision_bounds
 
     if "init" not in stages:
         return {}
@@ -236,13 +237,13 @@ class CampaignEntry:
     """The posterior filter kept a_COP (U_SIS and F_E2LOG below INIT's by ``planning.filter_min_improvement``)."""
     rho_normalised: bool
     evaluations: dict[str, dict]
-    """kind -> :func:`cop_app.evaluation.summary` payload."""
+    """kind -> :func:`cop_app.evaluation.monte_carlo.summary` payload."""
     plan_wall_time_s: float
     eval_wall_time_s: float
     wall_time_s: float
     """s, the whole task (pipeline + evaluations), as measured where it ran."""
     plan_u_sis: dict[str, float] = field(default_factory=dict)
-    """stage -> U_SIS of its F as :meth:`cop_app.pipeline.PlanResult.u_sis` measured it."""
+    """stage -> U_SIS of its F as :meth:`cop_app.planning.pipeline.PlanResult.u_sis` measured it."""
     source: str = "computed"
     """``"computed"`` in this run or ``"loaded"`` from the store."""
     stages_from_store: list[str] = field(default_factory=list)
@@ -426,7 +427,7 @@ def compute_target(
             continue
         evaluations[kind] = evaluation.summary(plan.preset, stage.z, plan.target)
     t_eval = time.perf_counter() - t1
-    from cop_app.flight import get_flight
+    from cop_app.core.flight import get_flight
 
     distance = distance_from_init(get_flight(plan.preset), plan.stages)
     return {
@@ -744,7 +745,7 @@ def run_campaign(
         PresetError: bad ``targets`` or targets outside the admissible box.
         CampaignError: bad ``workers``; Dask missing or its scheduler unreachable.
     """
-    from cop_app import report  # report reads campaign results; imported here to keep one direction
+    from cop_app.evaluation import report  # report reads campaign results; imported here to keep one direction
 
     t0 = time.perf_counter()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
@@ -835,7 +836,7 @@ def _compute(
     elif workers == 0:
         channel = _DirectChannel(tracker)
     else:
-        from cop_app.flight import get_flight
+        from cop_app.core.flight import get_flight
 
         get_flight(preset)  # build the compiled libraries once here, not in every worker at once
         ctx = multiprocessing.get_context("spawn")
@@ -900,7 +901,7 @@ def _nanmedian(x) -> float:
 
 def results_payload(result: CampaignResult) -> dict:
     """The content of ``results.json``: setup, findings and the per-target numbers."""
-    from cop_app import report
+    from cop_app.evaluation import report
 
     entries = []
     for e in result.entries:
@@ -1092,8 +1093,10 @@ def _check_cli_arguments(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m cop_app.campaign``: the same as ``cop-app campaign``."""
-    ap = argparse.ArgumentParser(prog="python -m cop_app.campaign", description="the paper's evaluation campaign")
+    """``python -m cop_app.evaluation.campaign``: the same as ``cop-app campaign``."""
+    ap = argparse.ArgumentParser(
+        prog="python -m cop_app.evaluation.campaign", description="the paper's evaluation campaign"
+    )
     ap.add_argument("--preset", default="demo", help="preset name in presets/ or a TOML path")
     ap.add_argument("--targets", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0, help="seed of the targets")

@@ -12,7 +12,7 @@ r"""The COP planning pipeline (paper Sec. III-C, Fig. 1; brief Sec. 7).
    least δ = ``planning.filter_min_improvement`` (default 1 %):
    U_SIS(a_COP) < (1 − δ) U_SIS(a_INIT) and F_E2LOG(a_COP) < F_E2LOG(a_INIT) − δ |F_E2LOG(a_INIT)|
    (the paper: δ = 0). With ``planning.cop_mode = "constrained"`` (a deviation) the two conditions
-   are constraints of the COP run itself (:attr:`cop_app.optimize.Goal.caps`), so the run's
+   are constraints of the COP run itself (:attr:`cop_app.planning.optimize.Goal.caps`), so the run's
    optimum is a point better than INIT on both, or its status says that none was found.
 
 Any further (w, ρ) Pareto point reuses the utopia and nadir and is warm-started from the computed
@@ -32,10 +32,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cop_app import tchebycheff as tch
 from cop_app.config import Preset, PresetError, check_target, preset_from_dict
-from cop_app.flight import CompiledFlight, get_flight
-from cop_app.optimize import Goal, OptimizationResult, decision_bounds, optimize
+from cop_app.core.flight import CompiledFlight, get_flight
+from cop_app.planning import tchebycheff as tch
+from cop_app.planning.optimize import Goal, OptimizationResult, decision_bounds, optimize
 
 STAGES = ("init", "pi", "theta", "e2log", "sis", "cop")
 SINGLE_STAGES = ("pi", "theta", "e2log")

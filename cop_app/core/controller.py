@@ -24,7 +24,7 @@ from __future__ import annotations
 import casadi as ca
 
 from cop_app.config import ControllerGains, VehicleParams
-from cop_app.model import allocation_inverse, rotation_matrix
+from cop_app.core.model import allocation_inverse, rotation_matrix
 
 NREF = 10
 """Reference sample: r_d (3) m, v_d (3) m/s, a_d (3) m/s^2, yaw_d (1) rad."""

@@ -7,8 +7,8 @@ Problem, in the optimiser vector :math:`z = (a, \delta)` (interior way-points, e
     g_\text{rotor}(z) \le 0, \quad \|r(T) - P_T\|^2 \le \epsilon^2, \quad g_\text{env}(z) \le 0
 
 ``g_rotor`` is the Kreisselmeier-Steinhauser aggregate of the squared-rotor-speed limits along the
-nominal closed loop (:mod:`cop_app.flight`); ε is ``trajectory.end_tolerance_m``; ``g_env`` the KS
-aggregate of the flight-envelope limits on the flight and its reference (:mod:`cop_app.envelope`).
+nominal closed loop (:mod:`cop_app.core.flight`); ε is ``trajectory.end_tolerance_m``; ``g_env`` the KS
+aggregate of the flight-envelope limits on the flight and its reference (:mod:`cop_app.core.envelope`).
 Feasibility is judged at the true limits: the rotor aggregate (an upper bound of the largest term),
 the end distance and each envelope family's largest term (not its smooth aggregate).
 
@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 import nlopt
 import numpy as np
 
-from cop_app import envelope
-from cop_app import tchebycheff as tch
-from cop_app.flight import CompiledFlight
+from cop_app.core import envelope
+from cop_app.core.flight import CompiledFlight
+from cop_app.planning import tchebycheff as tch
 from cop_app.vocabulary import OK_STATUSES, Status
 
 FIRST_STEP = 0.05
@@ -49,9 +49,9 @@ approach an active constraint from outside; without the back-off most of them mi
 limits by a few per cent (the end at 10.2-10.8 mm for 10 mm), so a run kept an early feasible
 iterate as its best for dozens of evaluations."""
 CAP_WEIGHTS = (0.5, 0.5, 0.0)
-"""Weights of the capped U_SIS (the SIS stage's, :data:`cop_app.pipeline.SIS_WEIGHTS`)."""
+"""Weights of the capped U_SIS (the SIS stage's, :data:`cop_app.planning.pipeline.SIS_WEIGHTS`)."""
 CAP_RHO = 1e-4
-"""ρ of the capped U_SIS (the posterior filter's measure, :meth:`cop_app.pipeline.PlanResult.u_sis`)."""
+"""ρ of the capped U_SIS (the posterior filter's measure, :meth:`cop_app.planning.pipeline.PlanResult.u_sis`)."""
 CAP_BACKOFF = 1e-3
 """The solver is asked for each capped value below cap − 1e-3·|cap| (feasible: below the cap)."""
 STATUS_OK = OK_STATUSES
@@ -64,7 +64,7 @@ class Goal:
 
     ``kind``: ``"single"`` (``index`` of F), ``"tchebycheff"`` (``weights``, ``utopia``, ``nadir``,
     ``rho``, ``normalised``), ``"achievement"`` (the same with the aspiration levels ``reference`` in
-    place of the utopia and signed differences: :func:`cop_app.front.achievement`), ``"feasibility"`` (squared scaled distance to ``anchor``: used by
+    place of the utopia and signed differences: :func:`cop_app.planning.front.achievement`), ``"feasibility"`` (squared scaled distance to ``anchor``: used by
     preconditioning to project a random trajectory onto the constraints).
 
     ``caps`` (constrained COP, a deviation from the paper): ``(U_SIS cap, F_E2LOG cap)``; a point
@@ -92,6 +92,7 @@ class Goal:
         """(3,) relative excess over the caps, <= 0 where met: the two max-terms of U_SIS (each plus
         the ρ-sum) over the U_SIS cap, then F_E2LOG over its cap; each divided by |cap|."""
         F = np.asarray(F, float)
+        assert self.caps is not None, "cap_excess needs caps"
         cu, ce = self.caps
         O = np.asarray(self.utopia)
         lam = tch.scales(CAP_WEIGHTS, self.utopia, self.nadir)
@@ -103,6 +104,7 @@ class Goal:
 
     def cap_jacobian(self, F: np.ndarray, dF: np.ndarray) -> np.ndarray:
         """(3, n) gradient of :meth:`cap_excess` from dF/dx (3, n)."""
+        assert self.caps is not None, "cap_jacobian needs caps"
         cu, ce = self.caps
         O = np.asarray(self.utopia)
         lam = tch.scales(CAP_WEIGHTS, self.utopia, self.nadir)
@@ -130,7 +132,7 @@ class Goal:
         if self.kind == "tchebycheff":
             return tch.tchebycheff(F, self.utopia, self.nadir, self.weights, self.rho, self.normalised)
         if self.kind == "achievement":
-            from cop_app.front import achievement
+            from cop_app.planning.front import achievement
 
             return achievement(F, self.reference, self.utopia, self.nadir, self.weights, self.rho, self.normalised)
         assert self.anchor is not None and x is not None, "the feasibility goal needs an anchor and x"
@@ -154,7 +156,7 @@ class OptimizationResult:
     message: str = ""
     history: dict[str, np.ndarray] = field(default_factory=dict)
     envelope: dict[str, float] = field(default_factory=dict)
-    """Measured envelope of the best point's nominal flight (:func:`cop_app.envelope.measure`)."""
+    """Measured envelope of the best point's nominal flight (:func:`cop_app.core.envelope.measure`)."""
 
     @property
     def ok(self) -> bool:

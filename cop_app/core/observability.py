@@ -79,7 +79,7 @@ import casadi as ca
 import numpy as np
 
 from cop_app.config import MetricOptions, VehicleParams
-from cop_app.model import NP, NU, NX, dynamics, specific_force_body
+from cop_app.core.model import NP, NU, NX, dynamics, specific_force_body
 
 NXA = NX + NP
 """Augmented state dimension (r, v, q, omega, kf, km)."""

@@ -17,7 +17,7 @@ Optimization*, Sec. 3.5 (Part II): for an aspiration level :math:`q` per objecti
     s(F; q) = \max_i \lambda_i (F_i - q_i) + \rho \sum_j c_j (F_j - q_j), \qquad
     \lambda_i = \frac{w_i}{F_i^N - F_i^O}
 
-i.e. the augmented Tchebycheff utility of :mod:`cop_app.tchebycheff` with the reference point
+i.e. the augmented Tchebycheff utility of :mod:`cop_app.planning.tchebycheff` with the reference point
 :math:`q` in place of the utopia :math:`F^O` and *signed* differences (no absolute value: a point
 better than the aspiration in every objective scores negative, and the minimiser is Pareto
 optimal whether :math:`q` is attainable or not). :math:`c_j = 1/(F_j^N - F_j^O)` with
@@ -44,9 +44,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cop_app import tchebycheff as tch
 from cop_app.config import PresetError
-from cop_app.optimize import STATUS_OK
+from cop_app.planning import tchebycheff as tch
+from cop_app.planning.optimize import STATUS_OK
 
 DEFAULT_STEP = 0.25
 """Grid step of the default sweep: 15 weight vectors."""
@@ -59,7 +59,7 @@ HV_REFERENCE = 1.1
 WEIGHT_TOL = 1e-6
 """Two weight vectors closer than this (max norm) are the same grid point."""
 FEASIBLE_STATUSES = STATUS_OK
-"""Optimiser statuses of a usable point (:data:`cop_app.optimize.STATUS_OK`)."""
+"""Optimiser statuses of a usable point (:data:`cop_app.planning.optimize.STATUS_OK`)."""
 
 
 # ------------------------------------------------------------------------------- weight grid
@@ -255,8 +255,8 @@ def validate_reference(reference, utopia, nadir, name: str = "reference") -> np.
 
 
 def reference_goal(reference, utopia, nadir, rho: float, normalised: bool = True, weights=(1 / 3, 1 / 3, 1 / 3)):
-    """The :class:`cop_app.optimize.Goal` of kind ``"achievement"`` minimising s(F; q)."""
-    from cop_app.optimize import Goal
+    """The :class:`cop_app.planning.optimize.Goal` of kind ``"achievement"`` minimising s(F; q)."""
+    from cop_app.planning.optimize import Goal
 
     return Goal(
         "achievement",

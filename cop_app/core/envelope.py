@@ -25,7 +25,7 @@ tilt).
 
 :func:`symbolic_terms` writes these as normalised terms :math:`c \le 0` (squared ratios minus one;
 the box in metres) for the compiled graph, where they are aggregated by one smooth maximum with an
-exact gradient (:mod:`cop_app.flight`). :func:`measure` computes the same quantities in NumPy from a
+exact gradient (:mod:`cop_app.core.flight`). :func:`measure` computes the same quantities in NumPy from a
 nominal flight and its Bézier curve, independently of the graph; it is what reports, exports and the
 dashboard show, and the tests' oracle for the graph.
 """
@@ -164,9 +164,9 @@ def measure(preset: Preset, nominal: dict, curve) -> dict[str, float]:
     the compiled graph).
 
     Args:
-        nominal: :meth:`cop_app.flight.CompiledFlight.nominal` output (``Z`` (16, N+1), ``U``
+        nominal: :meth:`cop_app.core.flight.CompiledFlight.nominal` output (``Z`` (16, N+1), ``U``
             (4, N+1), ``t`` (N+1,) s).
-        curve: the reference :class:`cop_app.bezier.PiecewiseBezier`.
+        curve: the reference :class:`cop_app.core.bezier.PiecewiseBezier`.
     Returns:
         ``box_margin_m`` (smallest distance inside the box over flight and reference, negative =
         outside), ``tracking_error_max_m``, ``speed_max_m_s``, ``acceleration_max_m_s2``,

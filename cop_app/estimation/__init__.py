@@ -1,0 +1,1 @@
+"""Estimation layer: the EKF on the augmented state and its measurement synthesis."""

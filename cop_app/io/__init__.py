@@ -1,0 +1,1 @@
+"""Input/output: the SQLite result store and trajectory export."""

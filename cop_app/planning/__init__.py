@@ -1,0 +1,1 @@
+"""Planning layer: Tchebycheff utilities, the NLopt optimiser and the COP pipeline."""
