@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from cop_app.config import PresetError, available_presets, check_campaign_targets, load_preset
+from cop_app.vocabulary import STAGES
 
-KINDS = ("init", "pi", "theta", "e2log", "sis", "cop")
+KINDS = STAGES
 SEED_RANGE = (0, 2**31 - 1)
 WORKERS_RANGE = (1, 64)
 POINT_ID_MAX = 2**63 - 1

@@ -65,6 +65,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
+from cop_app import vocabulary
 from cop_app.config import MODEL_VERSION, Preset, PresetError, check_target, load_preset, preset_from_dict
 from cop_app.evaluation import monte_carlo as evaluation
 from cop_app.io.store import ResultStore, StoreError
@@ -97,10 +98,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-CAMPAIGN_KINDS: tuple[str, ...] = ("init", "sis", "e2log", "cop")
+CAMPAIGN_KINDS: tuple[str, ...] = tuple(vocabulary.PAPER_KINDS)
 """The paper's four trajectory kinds (Sec. IV-A), in display order."""
 
-EVALUATED_KINDS: tuple[str, ...] = ("init", "pi", "theta", "e2log", "sis", "cop")
+EVALUATED_KINDS: tuple[str, ...] = tuple(vocabulary.STAGES)
 """Every stage whose trajectory is evaluated (Π- and Θ-optimal for completeness)."""
 
 EVAL_BLOB = "campaign-eval"

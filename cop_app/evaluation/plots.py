@@ -40,6 +40,7 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
+from cop_app import vocabulary
 from cop_app.planning import tchebycheff as tch
 
 __all__ = [
@@ -69,7 +70,7 @@ __all__ = [
     "tracking_box_figure",
 ]
 
-KIND_ORDER: list[str] = ["init", "pi", "theta", "e2log", "sis", "cop"]
+KIND_ORDER: list[str] = list(vocabulary.STAGES)
 """Display order of the trajectory kinds; user points ``"point-<id>"`` follow, sorted by id."""
 
 KIND_COLORS: dict[str, str] = {

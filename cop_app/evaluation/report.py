@@ -51,6 +51,7 @@ import numpy as np
 import plotly.graph_objects as go
 from scipy import stats as sps
 
+from cop_app import vocabulary
 from cop_app.evaluation import plots
 
 if TYPE_CHECKING:
@@ -76,7 +77,7 @@ __all__ = [
     "u_sis_history",
 ]
 
-PAPER_KINDS: tuple[str, ...] = ("init", "sis", "e2log", "cop")
+PAPER_KINDS: tuple[str, ...] = tuple(vocabulary.PAPER_KINDS)
 
 COP_REJECTED = "cop_rejected"
 """Pseudo-kind of the a_COP the posterior filter rejected (evaluated, reported beside COP)."""

@@ -36,19 +36,10 @@ from cop_app.config import Preset, PresetError, check_target, preset_from_dict
 from cop_app.core.flight import CompiledFlight, get_flight
 from cop_app.planning import tchebycheff as tch
 from cop_app.planning.optimize import Goal, OptimizationResult, decision_bounds, optimize
+from cop_app.vocabulary import SINGLE_STAGES, STAGE_LABELS, STAGES  # noqa: F401 (re-exported)
 
-STAGES = ("init", "pi", "theta", "e2log", "sis", "cop")
-SINGLE_STAGES = ("pi", "theta", "e2log")
 SIS_WEIGHTS = (0.5, 0.5, 0.0)
 COP_WEIGHTS = (1 / 3, 1 / 3, 1 / 3)
-STAGE_LABELS = {
-    "init": "INIT",
-    "pi": "min F_Pi",
-    "theta": "min F_Theta",
-    "e2log": "min F_E2LOG",
-    "sis": "SIS",
-    "cop": "COP",
-}
 
 Progress = Callable[[str, int, float], None]
 """progress(stage, evaluation, cost): called after every objective evaluation."""
