@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -388,3 +389,23 @@ def test_an_infeasible_point_shows_its_reason_and_is_not_exported(studio):
             s.points.pop("point-998", None)
             s.points.pop("point-997", None)
             s.error = ""
+
+
+def test_an_export_delivers_the_file_and_shows_the_vehicles_feasibility_report(studio):
+    """Exporting a feasible stage delivers the CSV and leaves the preset vehicle's feasibility
+    report (speed, acceleration, thrust, tilt, body rates, lowest z) for the export panel."""
+    delivered: list[tuple[str, bytes]] = []
+    done = threading.Event()
+
+    def deliver(name, data):
+        delivered.append((name, data))
+        done.set()
+
+    assert studio.request_export("sis", "csv", deliver)
+    assert done.wait(120), "the export never arrived"
+    name, data = delivered[0]
+    assert name.endswith(".csv") and data
+    report = studio.state.export_report
+    assert "SIS" in report and ("feasible" in report)
+    for limit in ("speed_max_m_s", "tilt_max_deg", "z_min_m"):
+        assert limit in report, report

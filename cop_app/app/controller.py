@@ -688,12 +688,21 @@ class Studio:
                 worker_fns.run_export,
                 (problem.to_dict(), np.asarray(result.z), fmt, name),
                 label=f"export {name}",
-                on_done=lambda r: deliver(r["filename"], r["data"]),
+                on_done=lambda r: self._export_done(name, r, deliver),
                 on_error=self._fail,
             ),
             kind="export",
         )
         return True
+
+    def _export_done(self, name: str, r: dict, deliver: Callable[[str, bytes], None]) -> None:
+        """Deliver an exported file and keep its feasibility report for the export panel."""
+        verdict = "feasible" if r.get("feasible") else "NOT feasible"
+        with self.state.lock:
+            vehicle = self.state.problem.vehicle.airframe if self.state.problem is not None else "vehicle"
+            self.state.export_report = f"{kind_label(name)} on the {vehicle}: {verdict}\n{r.get('report', '')}"
+        self.notify("export")
+        deliver(r["filename"], r["data"])
 
     def cancel(self, kinds: Iterable[str] | None = ("plan", "point", "evaluation", "trajectory", "sweep")) -> list[str]:
         """Cooperative cancel of the running jobs and drop of the waiting requests."""

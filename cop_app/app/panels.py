@@ -966,6 +966,7 @@ def populate_export_panel(server: viser.ViserServer, state: AppState, studio: St
         )
         download = server.gui.add_button("Download", hint="Save the selected trajectory as a plan file")
         note = server.gui.add_markdown("")
+        report = server.gui.add_markdown("")
 
     @download.on_click
     def _(event) -> None:
@@ -993,8 +994,15 @@ def populate_export_panel(server: viser.ViserServer, state: AppState, studio: St
             note.content = f"Selected: **{plots.kind_label(sel)}**"
         if download.disabled != bool(reason):
             download.disabled = bool(reason)
+        with studio.state.lock:
+            text = studio.state.export_report
+        shown = f"Feasibility for the vehicle (last export):\n\n```\n{text}\n```" if text else ""
+        if report.content != shown:
+            report.content = shown
 
-    return Panel("export", frozenset({"selection", "problem", "points"}), draw, {"format": fmt, "download": download})
+    return Panel(
+        "export", frozenset({"selection", "problem", "points", "export"}), draw, {"format": fmt, "download": download}
+    )
 
 
 # ----------------------------------------------------------------------------------- about

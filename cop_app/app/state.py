@@ -120,6 +120,8 @@ class AppState:
     """Per stage of the running plan, and ``"point"`` for the running point."""
     message: str = ""
     """Last informational message (one line)."""
+    export_report: str = ""
+    """Feasibility report of the last exported trajectory for the preset's vehicle (text table)."""
     error: str = ""
     """Last error (one line), shown until the next successful action."""
     target_error: str = ""

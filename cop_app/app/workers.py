@@ -244,11 +244,13 @@ def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
 
 
 def run_export(problem_dict: dict, z, fmt: str, label: str, *, cancel, emit) -> dict:
-    """A trajectory file (``export.export_trajectory``): ``{"status", "filename", "data"}``."""
+    """A trajectory file (``export.export_trajectory``) and the vehicle's feasibility report of it:
+    ``{"status", "filename", "data", "report" (text table), "feasible"}``."""
     from cop_app.io import export
 
     problem = preset_from_dict(problem_dict)
     start = np.asarray(problem.trajectory.start, dtype=float)
     target = problem.trajectory.resolved_target()
     filename, data = export.export_trajectory(problem, np.asarray(z, dtype=float), start, target, fmt=fmt, label=label)
-    return {"status": "done", "filename": filename, "data": data}
+    report = export.feasibility_report(problem, np.asarray(z, dtype=float), start, target)
+    return {"status": "done", "filename": filename, "data": data, "report": report.to_text(), "feasible": report.ok}
