@@ -62,7 +62,7 @@ def _f(default, lo=None, hi=None, unit="", doc="", choices=None, length=None):
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """One airframe: rigid body, rotor geometry and rotor limits; brief Sec. 2.
+    """One airframe: rigid body, rotor geometry and rotor limits; docs/DESIGN.md §2.
 
     The defaults are the AscTec Hummingbird (RotorS description files). Other airframes are data:
     ``vehicles/NAME.toml`` (see :func:`load_vehicle`), selected in a preset by ``vehicle = "NAME"``
@@ -105,7 +105,7 @@ class VehicleParams:
 
 @dataclass(frozen=True)
 class ControllerGains:
-    """Lee et al. (2010) gains at force/torque level; brief Sec. 3."""
+    """Lee et al. (2010) gains at force/torque level; docs/DESIGN.md §3."""
 
     k_r: float = _f(6.0, 0.0, 1e3, "N/m", "position gain")
     k_v: float = _f(4.7, 0.0, 1e3, "N s/m", "velocity gain")
@@ -230,7 +230,7 @@ class IntegratorConfig:
 
 @dataclass(frozen=True)
 class MetricOptions:
-    """Options of F_Pi, F_Theta and F_E2LOG (paper Eqs. u_pi, u_theta, u_e2log; brief Sec. 5)."""
+    """Options of F_Pi, F_Theta and F_E2LOG (paper Eqs. u_pi, u_theta, u_e2log; docs/DESIGN.md §5)."""
 
     sensitivity_scaling: str = _f(
         "relative", doc="'relative' (columns x p_c, default, a deviation) or 'raw' (paper)", choices=("relative", "raw")
@@ -248,7 +248,7 @@ class MetricOptions:
 
 @dataclass(frozen=True)
 class PlanningOptions:
-    """Optimiser settings of the COP pipeline (paper Sec. III-C; brief Sec. 6-7)."""
+    """Optimiser settings of the COP pipeline (paper Sec. III-C; docs/DESIGN.md §6-7)."""
 
     optimizer: str = _f(
         "gradient",

@@ -68,7 +68,7 @@ def test_paper_preset_is_the_paper_setup(paper_preset):
     # seeded random target in U(2,5) x U(2,5) x U(-0.5,1) (paper Sec. IV-A), yaw 0
     x, y, z, yaw = t.resolved_target()
     assert 2 <= x <= 5 and 2 <= y <= 5 and -0.5 <= z <= 1 and yaw == 0.0
-    # AscTec Hummingbird (brief Sec. 2): u_max = 133.4^2 (rev/s)^2, hover about 72 rev/s
+    # AscTec Hummingbird (docs/DESIGN.md §2): u_max = 133.4^2 (rev/s)^2, hover about 72 rev/s
     v = paper_preset.vehicle
     assert v.u_max == pytest.approx(133.4**2)
     assert math.sqrt(v.mass_kg * v.gravity_m_s2 / (4 * v.kf)) == pytest.approx(72.1, abs=0.1)

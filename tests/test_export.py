@@ -29,7 +29,7 @@ EXPECTED_COLUMNS = (
     "wz_d_rad_s, thrust_d_n, x_m, y_m, z_m, qw, qx, qy, qz, vx_m_s, vy_m_s, "
     "vz_m_s, wx_rad_s, wy_rad_s, wz_rad_s, rotor1_rev_s, rotor2_rev_s, rotor3_rev_s, rotor4_rev_s"
 ).split(", ")
-"""The brief's column list plus the flatness columns, written out independently of the module's constant."""
+"""The documented column list plus the flatness columns, written out independently of the module's constant."""
 
 POSITION = ("x_m", "y_m", "z_m")
 VELOCITY = ("vx_m_s", "vy_m_s", "vz_m_s")

@@ -2,7 +2,7 @@
 
 Oracles: SciPy ``solve_ivp`` DOP853 of the same closed loop (NumPy right-hand side of
 :mod:`cop_app.benchmark.reference`) and of the continuous sensitivity ODE
-:math:`\\dot\\Pi = f_z \\Pi + f_p` (brief Sec. 5); central finite differences of whole flights in
+:math:`\\dot\\Pi = f_z \\Pi + f_p` (docs/DESIGN.md §5); central finite differences of whole flights in
 (kf, km) for Pi and Theta, and of the objectives in the decision vector for the reverse-mode
 gradients; the hover equilibrium; CasADi's virtual machine against the compiled library; the
 compiled-library cache surviving a corrupt file.

@@ -93,7 +93,7 @@ def test_with_middle_weights_lsp_and_tchebycheff_disagree():
 
 
 def test_epigraph_form_has_the_same_minimiser():
-    """The smooth form min alpha + rho sum c_j (F_j - F_j^O) s.t. lambda_i (F_i - F_i^O) <= alpha (brief Sec. 6)."""
+    """The smooth form min alpha + rho sum c_j (F_j - F_j^O) s.t. lambda_i (F_i - F_i^O) <= alpha (docs/DESIGN.md §6)."""
     w, rho = (0.3, 0.7, 0.0), 1e-3
     lam = tch.scales(w, UTOPIA, NADIR)
     c = tch.augmentation(UTOPIA, NADIR, normalised=True)

@@ -212,7 +212,7 @@ def _settling_time(t, response, band):
 
 def test_crazyflie_position_step_settles_at_least_as_well_as_the_paper_prototype(crazyflie):
     """A 0.3 m step in x and z. Measured: Crazyflie overshoot 13.6 % (x) / 10.2 % (z), inside 5 % after 4.9 s,
-    2 % after 10.7 s; the paper's Hummingbird gains (brief Sec. 3, "stable, well-damped"): 9.6 %, 7.5 s, > 12 s.
+    2 % after 10.7 s; the paper's Hummingbird gains (docs/DESIGN.md §3, "stable, well-damped"): 9.6 %, 7.5 s, > 12 s.
     The overshoot is the position integrator's; after the peak it never swings more than 2 % below the target."""
     t, x, z, u = step_response(crazyflie)
     t_h, x_h, z_h, _ = step_response(load_preset("paper"))

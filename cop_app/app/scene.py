@@ -2,7 +2,7 @@
 
 Drawing only: every method takes results that the workers computed
 (:func:`cop_app.app.workers.trajectory_payload`) and turns them into viser scene nodes. Frames:
-world z up (brief Sec. 1); the quadrotor mesh (``static/quadrotor.glb``, body frame x forward,
+world z up (docs/DESIGN.md §1); the quadrotor mesh (``static/quadrotor.glb``, body frame x forward,
 z up) is posed by the flown state, position ``r`` [m] and quaternion ``q_wxyz`` body→world, which
 is also viser's convention.
 

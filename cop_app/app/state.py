@@ -22,7 +22,7 @@ from cop_app.evaluation.plots import sort_kinds
 from cop_app.planning.pipeline import COP_WEIGHTS, STAGES, PlanResult, StageResult
 
 RHO_LOG10_RANGE = (-4.0, -2.0)
-"""ρ slider range in log10 units: ρ ∈ [1e-4, 1e-2] (brief Sec. 6)."""
+"""ρ slider range in log10 units: ρ ∈ [1e-4, 1e-2] (docs/DESIGN.md §6)."""
 
 DEFAULT_SHOWN = ("init", "e2log", "sis", "cop")
 """Trajectories drawn and compared by default: the paper's four kinds (Sec. IV)."""

@@ -43,7 +43,7 @@ describes (way-points fixing :math:`n_\text{jc}` conditions on each side, :math:
 :math:`d \geq 2`; ``n_jc = 1`` (straight segments, :math:`d = 1`) is allowed here as the paper's own example.
 
 Everything is linear in the way-points, so the module also returns the constant matrices that map the decision
-vector :math:`\bm a` (the interior way-points, brief Sec. 4) to way-points and way-points to time samples, for use
+vector :math:`\bm a` (the interior way-points, docs/DESIGN.md §4) to way-points and way-points to time samples, for use
 inside a CasADi graph. Export to the Crazyswarm / ``uav_trajectories`` piecewise-polynomial CSV goes through the
 power basis in local time :math:`\tau = t - t_i \in [0, h]`.
 """
@@ -314,7 +314,7 @@ def waypoint_sample_operator(pieces: int, n_jc: int, duration_s: float, times: n
 
 @dataclass(frozen=True)
 class DecisionLayout:
-    """Layout of the decision vector a: the interior way-points 1..n-1 (brief Sec. 4).
+    """Layout of the decision vector a: the interior way-points 1..n-1 (docs/DESIGN.md §4).
 
     ``a = waypoints[1:n].ravel()``, i.e. (n - 1, 4, n_jc) row-major. The start and final way-points are at rest:
     position and yaw given, every derivative zero.

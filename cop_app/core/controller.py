@@ -1,5 +1,5 @@
 r"""Lee geometric tracking controller with a position integrator (paper Eqs. controlerror,
-desiredthrust, desiredtorque; Lee et al. 2010 in the z-up form of brief Sec. 3).
+desiredthrust, desiredtorque; Lee et al. 2010 in the z-up form of docs/DESIGN.md §3).
 
 With :math:`e_r = r - r_d`, :math:`e_v = v - v_d` and the integrator :math:`\dot\xi = e_r`:
 

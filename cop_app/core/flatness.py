@@ -2,7 +2,7 @@ r"""Differential flatness of the quadrotor: attitude, body rates and collective 
 
 The flat outputs :math:`\sigma = (x, y, z, \psi)` and their derivatives fix the state and the input of a
 quadrotor that follows the reference exactly (Mellinger & Kumar, ICRA 2011, Sec. III). This module uses the
-desired attitude of this code's Lee controller (:mod:`cop_app.core.controller`, brief Sec. 3) at zero tracking error,
+desired attitude of this code's Lee controller (:mod:`cop_app.core.controller`, docs/DESIGN.md §3) at zero tracking error,
 so the attitude here is the one the controller aims for:
 
 .. math::

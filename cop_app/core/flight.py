@@ -1,5 +1,5 @@
 r"""Closed-loop flight with exact sensitivities, as compiled CasADi functions (paper Sec. III-A;
-brief Sec. 5 and 9).
+docs/DESIGN.md §5 and §9).
 
 The closed loop :math:`\dot z = \phi(z, t, p)` with :math:`z = (x, \xi) \in \mathbb{R}^{16}`
 (plant at the true ``p``, Lee controller at the nominal ``p_c``) is integrated with fixed-step
@@ -11,7 +11,7 @@ the exact derivative of that discrete scheme,
     \Pi_0 = 0, \qquad \Theta_k = \frac{\partial c}{\partial z}(z_k) \Pi_k
 
 (no :math:`\partial c/\partial p` term: the controller uses ``p_c``), which converges to the
-continuous sensitivity ODE of the brief as dt → 0. The objectives (paper Eqs. u_pi, u_theta):
+continuous sensitivity ODE (docs/DESIGN.md §5) as dt → 0. The objectives (paper Eqs. u_pi, u_theta):
 
 .. math::
     F_\Pi = \int_0^T \|\Pi_r(t) D\|_F\,dt, \qquad F_\Theta = \int_0^T \|\Theta(t) D\|_F\,dt

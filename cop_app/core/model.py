@@ -1,4 +1,4 @@
-r"""Quadrotor rigid-body model (paper Eq. ``quadrotordq``; brief Sec. 1-2).
+r"""Quadrotor rigid-body model (paper Eq. ``quadrotordq``; docs/DESIGN.md §1-2).
 
 State :math:`x = (r, v, q, \omega) \in \mathbb{R}^{13}`: position ``r`` [m] and velocity ``v`` [m/s]
 in the world frame (z up), Hamilton unit quaternion ``q`` scalar first ``(qw, qx, qy, qz)``

@@ -2,7 +2,7 @@ r"""Expanded empirical local observability Gramian (E2LOG), symbolic in CasADi.
 
 The observability objective of the paper (Böhm et al., ICRA 2022, Sec. II-B "Observability
 Metric", Eqs. ``e2log`` and ``u_e2log``) follows Preiss et al., "Simultaneous self-calibration and
-navigation using trajectory optimization", IJRR 2018, Eqs. 8-16; brief Sec. 5.
+navigation using trajectory optimization", IJRR 2018, Eqs. 8-16; docs/DESIGN.md §5.
 
 **Augmented system.** The parameters are appended to the state and held constant,
 :math:`x_a = (r, v, q, \omega, k_f, k_m) \in \mathbb{R}^{15}`,
@@ -51,14 +51,14 @@ computing only the upper triangle. This is the same sum, positive semi-definite 
 and keeps the structural zeros of the high-order rows (the accelerometer rows vanish for
 :math:`a \ge 1`, since :math:`\dot p = 0` and :math:`u` is constant) out of the low-order products.
 
-**Objective** (paper Eq. ``u_e2log``; brief Sec. 5). Over the flight
+**Objective** (paper Eq. ``u_e2log``; docs/DESIGN.md §5). Over the flight
 :math:`\widetilde W_{\mathcal O} = \sum_k \widetilde W_{k\Delta t, \Delta t}` (paper Eq. ``e2log``) and
 
 .. math::
     F_{\mathrm{E^2LOG}} = -\lambda_{\min}\!\left(P_c\, \widetilde W_{\mathcal O, pp}\, P_c\right),
     \qquad P_c = \operatorname{diag}(p_c),
 
-restricted to the parameter block :math:`(k_f, k_m)`, a deviation (brief Sec. 5): the paper's
+restricted to the parameter block :math:`(k_f, k_m)`, a deviation (docs/DESIGN.md §5): the paper's
 :math:`\sigma_{\min}` of the whole Gramian is governed by weakly observable *state* directions (at
 hover the quaternion's norm and the heading give exactly zero), not by the parameters. ``'relative'``
 scaling (default, a deviation) uses :math:`P_c`, ``'raw'`` uses the identity. The ``'schur'`` variant
@@ -355,7 +355,7 @@ def parameter_information(W_O: Matrix, p_c, metrics: MetricOptions) -> Matrix:
 
 def e2log_cost(W_O: Matrix, p_c, metrics: MetricOptions) -> Matrix | float:
     r"""F_E2LOG (paper Eq. ``u_e2log``) restricted to the parameters: :math:`-\lambda_{\min}` of
-    :func:`parameter_information` (brief Sec. 5). Same kinds as :func:`parameter_information`.
+    :func:`parameter_information` (docs/DESIGN.md §5). Same kinds as :func:`parameter_information`.
     """
     return -lambda_min_sym2(parameter_information(W_O, p_c, metrics))
 

@@ -1,5 +1,5 @@
 r"""Extended Kalman filter on the augmented quadrotor state (paper Sec. IV-B "Estimation Error";
-brief Sec. 8).
+docs/DESIGN.md §8).
 
 The paper evaluates each trajectory with the iterated EKF of Böhm et al. (2021) on the rotor
 coefficients ``p = (kf, km)``; its noise values are not published, so the defaults below (and in
@@ -50,7 +50,7 @@ term.
 
 **Update** at every sample with :math:`z = (r, a_B, \omega_B) + n \in \mathbb{R}^9`,
 :math:`n \sim N(0, R)`, :math:`R = \mathrm{diag}(\sigma_r^2 I_3, \sigma_a^2 I_3, \sigma_g^2 I_3)`
-and the model :math:`h(x_a, u) = (r, (k_f \sum u_i / m)\, e_3, \omega)` (brief Sec. 5). With
+and the model :math:`h(x_a, u) = (r, (k_f \sum u_i / m)\, e_3, \omega)` (docs/DESIGN.md §5). With
 :math:`H = \partial h(\hat x^- \boxplus \delta)/\partial\delta`, :math:`D = \partial h / \partial u`
 and :math:`\bar R = R + D \Sigma_u D^\top` (the rotor-speed noise seen through the accelerometer
 model), the iterated EKF (Gauss-Newton on the update, ``options.iterations`` passes; one pass is
@@ -743,7 +743,7 @@ def evaluate_estimation(
     metrics: MetricOptions,
     options: EstimationOptions,
 ) -> EstimationResult:
-    """``options.runs`` seeded EKF runs on one flight (paper Sec. IV-B; brief Sec. 8).
+    """``options.runs`` seeded EKF runs on one flight (paper Sec. IV-B; docs/DESIGN.md §8).
 
     Each run starts at the true initial state with the parameter guess
     ``p_true * (1 + U(-s, s))``, ``s = options.initial_spread``, and P0 of

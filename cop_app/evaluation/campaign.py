@@ -1,4 +1,4 @@
-r"""The paper's evaluation campaign (paper Sec. IV; brief Sec. 8): many targets, four trajectory kinds.
+r"""The paper's evaluation campaign (paper Sec. IV; docs/DESIGN.md §8): many targets, four trajectory kinds.
 
 For each of ``targets`` seeded targets :math:`P_T = (U(2,5), U(2,5), U(-0.5,1))` m, yaw 0 (the box is
 ``trajectory.target_low/high`` of the preset), the whole COP pipeline runs (:func:`cop_app.planning.pipeline.plan`:

@@ -1,4 +1,4 @@
-r"""Evaluation of planned trajectories (paper Sec. IV-B; brief Sec. 8).
+r"""Evaluation of planned trajectories (paper Sec. IV-B; docs/DESIGN.md §8).
 
 * **Tracking** (paper Fig. 4): per trajectory and perturbation level σ, ``evaluation.flights``
   closed-loop flights with the plant at :math:`p = p_c (1 + \delta)`, :math:`\delta \sim U(-\sigma,

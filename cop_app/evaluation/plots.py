@@ -16,7 +16,7 @@ by its initial value so runs of different magnitude average meaningfully:
     \hat U_{\mathrm{COP},k}(i) = \frac{U_{\mathrm{COP},k}(i)}{U_{\mathrm{COP},k}(0)}.
 
 For E2LOG the paper plots the *inverse* (the Gramian's smallest eigenvalue can grow unbounded).
-With :math:`F_{\mathrm{E^2LOG}} = -\lambda_{\min}` (brief Sec. 5),
+With :math:`F_{\mathrm{E^2LOG}} = -\lambda_{\min}` (docs/DESIGN.md §5),
 
 .. math::
     \hat F_{\mathrm{E^2LOG},k}(i) = \frac{F_{\mathrm{E^2LOG},k}(0)}{F_{\mathrm{E^2LOG},k}(i)}
@@ -135,7 +135,7 @@ AXIS_TITLES: dict[str, str] = {
     "F_E2LOG": "F_E2LOG = −λ_min [–]",
 }
 
-"""Axis title of each objective (relative sensitivities, i.e. per unit of p/p_c; brief Sec. 5)."""
+"""Axis title of each objective (relative sensitivities, i.e. per unit of p/p_c; docs/DESIGN.md §5)."""
 
 LOG_AXIS_TITLES: dict[str, str] = {
     "F_Pi": "F_Π = ∫‖Π_r‖ dt [m·s], log",

@@ -18,7 +18,7 @@ undefined because some resamples hold no data of a kind, e.g. no accepted COP). 
 *reproduced* if all its claims hold, *not reproduced* if any fails, *not measurable* if a measure has
 no value on the whole campaign, and *inconclusive* otherwise.
 
-Findings (brief Sec. 8) and their claims:
+Findings (docs/DESIGN.md §8) and their claims:
 
 * **F1** SIS and E2LOG conflict. Claims: the fraction of targets whose SIS run ended with a larger
   F_E2LOG than INIT's, and the fraction whose E2LOG run ended with a larger U_SIS than INIT's, are
@@ -98,7 +98,7 @@ CLAIMS: dict[str, str] = {
     "F4": "COP lowers both U_SIS and F_E2LOG below INIT",
     "F5": "differences between kinds shrink from the smallest to the largest perturbation",
 }
-"""The paper's findings (brief Sec. 8), as checked."""
+"""The paper's findings (docs/DESIGN.md §8), as checked."""
 
 RULES: dict[str, str] = {
     "F1": "both fractions of targets (SIS raised F_E2LOG above INIT; E2LOG raised U_SIS above INIT) > 1/2",

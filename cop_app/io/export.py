@@ -16,8 +16,8 @@ number written with Python's shortest round-trip ``repr`` (lossless). No comment
 * Flatness columns (:mod:`cop_app.core.flatness`): the attitude the Lee controller aims for at zero tracking error
   (quaternion ``q*_d``), the body rates ``w*_d_rad_s`` it implies and the collective thrust ``thrust_d_n`` =
   :math:`m \|\ddot r_d + g e_3\|`: what ``cmdFullState`` and other full-state set-points take.
-* Flight columns: the nominal closed loop (plant and Lee controller at the nominal :math:`(k_f, k_m)`, brief
-  Sec. 3 and 5) integrated by the fixed-step RK4 of :mod:`cop_app.core.flight` (step :math:`\Delta t`), resampled by
+* Flight columns: the nominal closed loop (plant and Lee controller at the nominal :math:`(k_f, k_m)`,
+  docs/DESIGN.md §3 and §5) integrated by the fixed-step RK4 of :mod:`cop_app.core.flight` (step :math:`\Delta t`), resampled by
   linear interpolation between RK4 samples,
 
   .. math::

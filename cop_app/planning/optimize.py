@@ -1,4 +1,4 @@
-r"""Constrained trajectory optimisation over NLopt (paper Eq. ``fmincon``; brief Sec. 6-7).
+r"""Constrained trajectory optimisation over NLopt (paper Eq. ``fmincon``; docs/DESIGN.md §6-7).
 
 Problem, in the optimiser vector :math:`z = (a, \delta)` (interior way-points, end offset):
 

@@ -1,4 +1,4 @@
-r"""The COP planning pipeline (paper Sec. III-C, Fig. 1; brief Sec. 7).
+r"""The COP planning pipeline (paper Sec. III-C, Fig. 1; docs/DESIGN.md §7).
 
 1. **Preconditioning** (``init``): seeded random interior way-points in the admissible box A,
    projected onto the constraints (rotor-speed limits along the nominal closed loop; nominal flight

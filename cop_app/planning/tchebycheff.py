@@ -12,7 +12,7 @@ the ρ-sum larger than the max term even at ρ = 1e-4, and the weights stop matt
 demo preset: the SIS run, w_E2LOG = 0, stayed at a_INIT with a 33 mm median tracking error, against
 5.4 mm with the normalised sum; README, deviation 4).
 
-Gradient solvers use the equivalent smooth epigraph form (brief Sec. 6):
+Gradient solvers use the equivalent smooth epigraph form (docs/DESIGN.md §6):
 
 .. math::
     \min_{a, \alpha}\ \alpha + \rho \sum_j c_j (F_j - F_j^O) \quad \text{s.t.} \quad
