@@ -30,8 +30,8 @@ pytestmark = [
 ]
 
 PLOTTED_POINTS_JS = """() => Math.max(0, ...Array.from(document.querySelectorAll('.js-plotly-plot'))
-    .map(gd => new Set((gd.data || []).map(t => t.name).filter(n => /^Point \\d+$/.test(n || ''))).size))"""
-"""The most user points ("Point <id>" traces) that one plotly figure in the page draws."""
+    .map(gd => (gd.data || []).filter(t => t.name === 'points (id)').reduce((n, t) => n + (t.x || []).length, 0)))"""
+"""The most user points (the Pareto scatter's one "points (id)" trace) that one plotly figure draws."""
 
 
 def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
@@ -152,8 +152,9 @@ def test_a_slider_drag_shows_a_computed_point_immediately(page, app):
         assert max(s for s, _ in seen) < 0.2, seen  # server: the lookup and selection per update
         name = app.studio.front.nearest["name"]
         label = "Point " + name.split("-")[1] if name.startswith("point-") else None
-        if label:
-            assert label in page.get_by_role("combobox", name="Trajectory").input_value()
+        if label:  # the dropdown follows in the same redraw; its message may land just after the text
+            combo = page.get_by_role("combobox", name="Trajectory")
+            wait_for(lambda: label in combo.input_value(), 10, f"the Trajectory dropdown to show {label}")
         # then the exact point, computed once the slider rests, replaces it (latest wins: one
         # computation per pause longer than the debounce in the stream of slider updates)
         wait_for(lambda: set(app.studio.state.points) - before, 120, "the exact point")
