@@ -30,8 +30,9 @@ pytestmark = [
 ]
 
 PLOTTED_POINTS_JS = """() => Math.max(0, ...Array.from(document.querySelectorAll('.js-plotly-plot'))
-    .map(gd => (gd.data || []).filter(t => t.name === 'points (id)').reduce((n, t) => n + (t.x || []).length, 0)))"""
-"""The most user points (the Pareto scatter's one "points (id)" trace) that one plotly figure draws."""
+    .map(gd => (gd._fullData || []).filter(t => t.name === 'points (id)').reduce((n, t) => n + (t.x || []).length, 0)))"""
+"""The most user points (the Pareto scatter's one "points (id)" trace) that one plotly figure draws
+(``_fullData``: plotly's decoded arrays; ``data`` keeps the figure's base64-encoded ones)."""
 
 
 def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
