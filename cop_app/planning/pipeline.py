@@ -36,7 +36,7 @@ from cop_app.config import Preset, PresetError, check_target, preset_from_dict
 from cop_app.core.flight import CompiledFlight, get_flight
 from cop_app.planning import tchebycheff as tch
 from cop_app.planning.optimize import Goal, OptimizationResult, decision_bounds, optimize
-from cop_app.vocabulary import SINGLE_STAGES, STAGE_LABELS, STAGES  # noqa: F401 (re-exported)
+from cop_app.vocabulary import SINGLE_STAGES, STAGE_LABELS, STAGES, Stage  # noqa: F401 (re-exported)
 
 SIS_WEIGHTS = (0.5, 0.5, 0.0)
 COP_WEIGHTS = (1 / 3, 1 / 3, 1 / 3)
@@ -414,9 +414,9 @@ def computed_points(result: PlanResult, store=None) -> list[StageResult]:
         if n in result.stages:
             st = result.stages[n]
             pts.append(StageResult(n, st.result, tuple(np.eye(3)[i]), None, st.accepted))
-    for n in ("sis", "cop"):
-        if n in result.stages:
-            pts.append(result.stages[n])
+    for name in (Stage.SIS, Stage.COP):
+        if name in result.stages:
+            pts.append(result.stages[name])
     if store is not None:
         for payload in store.list_points(result.problem_key):
             pts.append(StageResult.from_payload(payload, point_id=payload["id"]))
