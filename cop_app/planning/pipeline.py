@@ -155,15 +155,8 @@ def initial_guess(preset: Preset, flight: CompiledFlight) -> tuple[np.ndarray, n
     Way-points are drawn uniformly in the part of the box A that lies within ``init_spread`` of
     the straight line from start to target (1 = the whole box, the paper's literal setting).
     """
-    s = flight.structure
     lo, hi = decision_bounds(flight)
-    start, target = np.asarray(preset.trajectory.start, float), preset.trajectory.resolved_target()
-    n, n_jc = s.pieces, preset.trajectory.n_jc
-    line = np.zeros((n - 1, 4, n_jc))
-    for i in range(1, n):
-        line[i - 1, :, 0] = start + (target - start) * i / n
-    line[:, :, 1] = (target - start) / preset.trajectory.duration_s
-    x_line = np.clip((np.append(line.ravel(), np.zeros(3)) - lo) / (hi - lo), 0, 1)
+    x_line = (straight_line(preset, flight) - lo) / (hi - lo)  # in [0, 1]: straight_line clips to the box
     rng = np.random.default_rng(preset.planning.seed)
     x = x_line + preset.planning.init_spread * (rng.uniform(0, 1, lo.size) - x_line)
     x[-3:] = 0.5  # no end offset
