@@ -226,7 +226,7 @@ def test_an_error_in_an_optimiser_callback_surfaces_instead_of_a_status(demo, mo
     start, target = _ends(preset)
     z0 = pipeline.straight_line(preset, flight)
     calls = {"n": 0}
-    real = flight.jacobian
+    real = flight.evaluate_with_jacobian
 
     def broken(*args):
         calls["n"] += 1
@@ -234,6 +234,6 @@ def test_an_error_in_an_optimiser_callback_surfaces_instead_of_a_status(demo, mo
             raise ValueError("a defect in a callback")
         return real(*args)
 
-    monkeypatch.setattr(flight, "jacobian", broken)
+    monkeypatch.setattr(flight, "evaluate_with_jacobian", broken)
     with pytest.raises(ValueError, match="a defect in a callback"):
         optimize(flight, Goal("single", index=0), z0, start, target, max_evals=20)

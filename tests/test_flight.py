@@ -28,11 +28,11 @@ from scipy.integrate import solve_ivp, trapezoid
 
 from cop_app.benchmark import reference
 from cop_app.core.controller import lee_control
-from cop_app.core.flight import NZ, CompiledFlight, FlightStructure, _closed_loop, get_flight
+from cop_app.core.flight import GRADIENT_ROWS, NZ, CompiledFlight, FlightStructure, _closed_loop, get_flight
 from cop_app.core.model import NP, NU, NX, hover_input
 
-SEEDS_ALL = np.eye(8)
-"""Unit seeds of the 7 outputs (F_Pi, F_Theta, F_E2LOG, g_rotor, g_end x, y, z)."""
+SEEDS_ALL = np.eye(len(GRADIENT_ROWS))
+"""Unit seeds of the 6 gradient rows (F_Pi, F_Theta, F_E2LOG, g_rotor, ||r(T) - target||^2, g_envelope)."""
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -222,15 +222,17 @@ def test_pi_and_theta_match_finite_differences_of_whole_flights(demo_flight, dem
 
 # ----------------------------------------------------------------------------- 3. gradients vs FD
 def _vjp_jacobian(flight: CompiledFlight, z, start, target) -> np.ndarray:
-    """(8, n_dec) d(F, g)/dz from the vector-Jacobian product with unit seeds, 3 columns per call."""
-    rows = [flight.vjp(z, start, target, SEEDS_ALL[:, i : i + 3])[2] for i in range(0, 8, 3)]
+    """(6, n_dec) gradient rows from the vector-Jacobian product with unit seeds, 3 columns per call."""
+    rows = [flight.vjp(z, start, target, SEEDS_ALL[:, i : i + 3])[2] for i in range(0, len(GRADIENT_ROWS), 3)]
     return np.vstack(rows)
 
 
 def test_objective_and_constraint_gradients_match_central_differences(demo_flight, demo_preset):
-    """d(F_Pi, F_Theta, F_E2LOG, g)/dz by reverse mode against central differences, step 1e-4.
+    """The gradient rows by reverse mode against central differences of ``objectives``, step 1e-4:
+    F_Pi, F_Theta, F_E2LOG, the rotor KS, ||r(T) - target||^2 (from g's end offsets) and the
+    envelope KS.
 
-    Measured (norm-wise, per output): 5e-10, 7e-10, 1e-9, 5e-8, 2e-11, 2e-11, 1e-11 at a step of
+    Measured (norm-wise, per row): 5.5e-10, 6.6e-10, 1.1e-9, 5.0e-8, 9.7e-10, 8.6e-11 at a step of
     1e-4 (the way-point entries are O(1) m, m/s, m/s^2). The rotor aggregate (KS, beta = 200) is
     truncation-limited: its error falls as h^2 (8e-7 at 4e-4, 6e-10 at 1e-5).
     """
@@ -239,7 +241,10 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
     start, target = _ends(demo_preset)
     F0, g0 = demo_flight.objectives(z, start, target)
     J = _vjp_jacobian(demo_flight, z, start, target)
-    assert J.shape == (8, s.n_dec)
+    assert J.shape == (6, s.n_dec)
+
+    def rows_of(F, g):
+        return np.concatenate([F, [g[0], g[1:4] @ g[1:4], g[4]]])
 
     h = 1e-4
     fd = np.empty_like(J)
@@ -248,20 +253,18 @@ def test_objective_and_constraint_gradients_match_central_differences(demo_fligh
         e[i] = h
         Fp, gp = demo_flight.objectives(z + e, start, target)
         Fm, gm = demo_flight.objectives(z - e, start, target)
-        fd[:, i] = (np.concatenate([Fp, gp]) - np.concatenate([Fm, gm])) / (2 * h)
-    names = ["F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "g_end_x", "g_end_y", "g_end_z", "g_envelope"]
-    for k, name in enumerate(names):
+        fd[:, i] = (rows_of(Fp, gp) - rows_of(Fm, gm)) / (2 * h)
+    for k, name in enumerate(GRADIENT_ROWS):
         assert np.linalg.norm(J[k]) > 0, f"{name}: zero gradient"
         err = np.linalg.norm(J[k] - fd[k]) / np.linalg.norm(J[k])
         assert err < 1e-6, f"{name}: gradient relative error {err:.2e} against central differences"
 
-    # the vjp's own F, g are the objectives'; a mixed seed is the same combination of rows. The
-    # constraints come from the plain flight there and from the sensitivity flight here: the same
-    # arithmetic in another order, so the end offsets (r(T) - target, r ~ 1 m) agree to a few ulp of 1 m
-    w = np.random.default_rng(7).normal(size=(8, 2))
+    # the vjp's own F, g are the objectives' to the bit (one forward pass gives both: the optimiser
+    # records them in place of a separate evaluation); a mixed seed is the same combination of rows
+    w = np.random.default_rng(7).normal(size=(6, 2))
     F, g, rows = demo_flight.vjp(z, start, target, w)
-    np.testing.assert_allclose(F, F0, rtol=1e-14)
-    np.testing.assert_allclose(g, g0, rtol=1e-13, atol=1e-14)
+    np.testing.assert_array_equal(F, F0)
+    np.testing.assert_array_equal(g, g0)
     np.testing.assert_allclose(rows, w.T @ J, rtol=1e-9, atol=1e-12 * np.abs(w.T @ J).max())
 
 

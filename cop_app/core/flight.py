@@ -61,6 +61,11 @@ NZ = NX + 3
 N_CONSTRAINTS = 5
 """Constraint outputs g: rotor-limit KS aggregate (<= 0 feasible), end position error x, y, z (m),
 flight-envelope KS aggregate (<= 0 feasible; :mod:`cop_app.core.envelope`)."""
+GRADIENT_ROWS = ("F_Pi", "F_Theta", "F_E2LOG", "g_rotor", "end_error_sq_m2", "g_envelope")
+"""Rows of :meth:`CompiledFlight.jacobian`: the three objectives, the rotor KS aggregate, the squared
+distance of r(T) from the target (m^2) and the envelope KS aggregate: what the optimiser uses."""
+N_PLAIN_ROWS = 4
+"""Gradient rows after F_Pi and F_Theta: they depend on the states only (the plain-flight sweep)."""
 N_ENVELOPE = len(envelope.FAMILIES)
 """Envelope output: the true (not smoothed) largest normalised term of each family, -1 when off."""
 
@@ -335,6 +340,43 @@ def _ks_max(g, beta: float):
     return m + ca.log(ca.sum1(ca.sum2(ca.exp(beta * (g - m))))) / beta
 
 
+def _per_step(adj, nadj: int):
+    """Adjoints of ``nadj`` directions side by side, (r, c * nadj), to one column per sample with
+    the directions stacked, (r * nadj, c): the layout a fold's per-step input takes."""
+    c = adj.shape[1] // nadj
+    return ca.vertcat(*[adj[:, i * c : (i + 1) * c] for i in range(nadj)])
+
+
+def _reverse_steps(s: FlightStructure, n_sens: int, n_plain: int) -> tuple[ca.Function, ca.Function]:
+    """One backward step of the sensitivity and of the plain flight, for folding in reverse time.
+
+    ``sens_back(lz, lS, z, S, refs, sZ, sS, sU, sTH) -> (lz', lS', a_refs)``: given the adjoints
+    (``n_sens`` directions stacked) of step k's outputs z_{k+1}, S_{k+1} (carried ``l`` plus direct
+    seeds ``s``), u_k and Theta_k, the adjoints of its inputs z_k, S_k and stage references.
+    ``plain_back(lz, z, refs, sZ, sU) -> (lz', a_refs)`` likewise without sensitivities. The
+    forward step is recomputed inside from z_k (SX), so the reverse fold needs no stored tape.
+    """
+    sens, plain = _step_functions(s)
+    p_nom = ca.DM(s.preset.vehicle.p_nominal)
+    z, S, ref3 = ca.SX.sym("z", NZ), ca.SX.sym("S", NZ * NP), ca.SX.sym("refs", NSTAGE_REF)
+
+    def back(name, outs, ins, n, carried):
+        """Outputs ``outs`` of which the first ``carried`` are the fold's accumulators."""
+        sizes = [o.numel() for o in outs]
+        lam = [ca.SX.sym(f"l{i}", sizes[i] * n) for i in range(carried)]
+        seeds = [ca.SX.sym(f"s{i}", r * n) for i, r in enumerate(sizes)]
+        total = [lam[i] + seeds[i] if i < carried else seeds[i] for i in range(len(outs))]
+        V = ca.vertcat(*[ca.reshape(t, r, n) for t, r in zip(total, sizes, strict=True)])
+        adj = ca.jtimes(ca.vertcat(*outs), ca.vertcat(*ins), V, True)  # (sum of input sizes, n)
+        rows = np.cumsum([0] + [x.numel() for x in ins])
+        parts = [ca.reshape(adj[rows[i] : rows[i + 1], :], (rows[i + 1] - rows[i]) * n, 1) for i in range(len(ins))]
+        return ca.Function(name, [*lam, *ins, *seeds], parts, _SX_OPTIONS)
+
+    sens_back = back("sens_back", sens(z, S, ref3), [z, S, ref3], n_sens, 2)
+    plain_back = back("plain_back", plain(z, ref3, p_nom)[:2], [z, ref3], n_plain, 1)
+    return sens_back, plain_back
+
+
 @dataclass
 class SymbolicFlight:
     """The MX graphs of one structure, before compilation."""
@@ -367,16 +409,16 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
     ref_samples = _reference_at_samples(s, cp_pieces)  # envelope: reference and derivatives at t_k
     z0 = ca.vertcat(start[0:3], ca.DM.zeros(3, 1), ca.cos(start[3] / 2), 0, 0, ca.sin(start[3] / 2), ca.DM.zeros(6, 1))
 
+    # controller output and Theta at the final sample t = T
+    zs, Ss, rs = ca.MX.sym("zs", NZ), ca.MX.sym("Ss", NZ * NP), ca.MX.sym("rs", NREF)
+    uT_sym, _ = lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)
+    thT_sym = ca.jacobian(uT_sym, zs) @ ca.reshape(Ss, NZ, NP)
+    fT = ca.Function("final_u", [zs, Ss, rs], [uT_sym, ca.reshape(thT_sym, NU * NP, 1)])
+
     def nominal_flight():
         fold = sens_step.mapaccum("sens_fold", N, 2)  # both z and S are accumulators
         Z, Sa, U, TH = fold(z0, ca.DM.zeros(NZ * NP, 1), refs_all)
-        zN, SN = Z[:, N - 1], Sa[:, N - 1]
-        # controller output and Theta at the final sample t = T
-        zs, Ss, rs = ca.MX.sym("zs", NZ), ca.MX.sym("Ss", NZ * NP), ca.MX.sym("rs", NREF)
-        uT_sym, _ = lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)
-        thT_sym = ca.jacobian(uT_sym, zs) @ ca.reshape(Ss, NZ, NP)
-        fT = ca.Function("final_u", [zs, Ss, rs], [uT_sym, ca.reshape(thT_sym, NU * NP, 1)])
-        uT, thT = fT(zN, SN, ref_T)
+        uT, thT = fT(Z[:, N - 1], Sa[:, N - 1], ref_T)
         Z_all = ca.horzcat(z0, Z)
         S_all = ca.horzcat(ca.DM.zeros(NZ * NP, 1), Sa)
         U_all = ca.horzcat(U, uT)
@@ -436,31 +478,72 @@ def build_symbolic(s: FlightStructure) -> SymbolicFlight:
         "objectives", [dec, start, target], [F, g, env_max], ["dec", "start", "target"], ["F", "g", "envelope"]
     )
 
-    # Exact Jacobian of (F, g) in two reverse sweeps. Only F_Pi and F_Theta depend on the
-    # sensitivities: their 2 rows go backwards through the sensitivity recursion; F_E2LOG and the
-    # constraints depend on the states alone and go backwards through the plain flight (3.4x
-    # fewer operations per step), 5 rows at once sharing one forward pass.
+    # The optimiser's gradient rows (GRADIENT_ROWS) in two reverse sweeps, each after a single
+    # forward pass (CasADi's own reverse of a fold recomputes the forward pass; the sensitivity
+    # sweep's forward pass also gives the values of `objectives`, to the bit). Only F_Pi and
+    # F_Theta depend on the sensitivities: their 2 rows go backwards through the sensitivity
+    # recursion; the other 4 depend on the states alone and go backwards through the plain flight
+    # (4 directions: the end condition enters as ||e||^2, not as 3 rows; docs/DESIGN.md §9).
     ins = [dec, start, target]
-    sens_part = ca.Function("sens_part", ins, [ca.vertcat(F_pi, F_theta)])
-    J_sens = sens_part.reverse(2)(dec, start, target, ca.vertcat(F_pi, F_theta), ca.DM.eye(2))[0]
+    Zh, Sh = ca.MX.sym("Z", NZ, N + 1), ca.MX.sym("S", NZ * NP, N + 1)
+    Uh, THh = ca.MX.sym("U", NU, N), ca.MX.sym("TH", NU * NP, N)
+    uT_h, thT_h = fT(Zh[:, N], Sh[:, N], ref_T)
+    pi_h, th_h = sens_norms(Sh, ca.horzcat(THh, thT_h))
+    F_e2_h, _, g_h, _ = path_terms(Zh, ca.horzcat(Uh, uT_h))
+    head_in = [Zh, Sh, Uh, THh, dec, start, target]
+    # one function per group of rows: a reverse sweep only visits the graph of its own rows
+    heads = {
+        "sens": ca.Function("head_sens", head_in, [ca.vertcat(trapz(pi_h), trapz(th_h))]),
+        "e2log": ca.Function("head_e2log", head_in, [F_e2_h]),
+        "rotor": ca.Function("head_rotor", head_in, [g_h[0]]),
+        "end_sq": ca.Function("head_end_sq", head_in, [ca.sumsqr(g_h[1:4])]),
+        "envelope": ca.Function("head_envelope", head_in, [g_h[4]]),
+    }
+    refs_of = ca.Function("refs_of", ins, [refs_all])
+    back = list(range(N - 1, -1, -1))  # the reverse sweep visits steps N-1 .. 0
+    after = [k + 1 for k in back]  # ... and seeds each with the adjoint of its output z_{k+1}
+
+    def dec_rows(groups, nominal, fold, accumulators, step_inputs):
+        """d(rows)/d dec (rows, n_dec) of head groups [(name, rows)] at the forward pass ``nominal``
+        (Z, S, U, TH): each head's direct dependence plus the way back through the flight."""
+        nadj = sum(n for _, n in groups)
+        adj = [heads[name].reverse(n)(*nominal, *ins, ca.DM.zeros(n, 1), ca.DM.eye(n)) for name, n in groups]
+        seeds = [_per_step(ca.horzcat(*[a[i] for a in adj]), nadj) for i in range(4)]  # Z, S, U, TH
+        a_ref = fold(*accumulators(nadj), *step_inputs(*seeds))[-1][:, back]  # (30 nadj, N), step order
+        a_ref = ca.horzcat(*[a_ref[i * NSTAGE_REF : (i + 1) * NSTAGE_REF, :] for i in range(nadj)])
+        via_refs = refs_of.reverse(nadj)(*ins, ca.DM.zeros(NSTAGE_REF, N), a_ref)[0]
+        return (ca.horzcat(*[a[4] for a in adj]) + via_refs).T
+
+    rev_sens, rev_plain = _reverse_steps(s, 2, N_PLAIN_ROWS)
+    J_sens = dec_rows(
+        [("sens", 2)],
+        (Z_all, S_all, U_all[:, :N], TH_all[:, :N]),
+        rev_sens.mapaccum("sens_back", N, 2),
+        lambda m: (ca.DM.zeros(NZ * m, 1), ca.DM.zeros(NZ * NP * m, 1)),
+        lambda sZ, sS, sU, sTH: (
+            Z_all[:, back],
+            S_all[:, back],
+            refs_all[:, back],
+            sZ[:, after],
+            sS[:, after],
+            sU[:, back],
+            sTH[:, back],
+        ),
+    )
     fns["jac_sens"] = ca.Function(
-        "jac_sens", ins, [ca.vertcat(F_pi, F_theta), J_sens.T], ["dec", "start", "target"], ["F", "J"]
+        "jac_sens", ins, [F, g, env_max, J_sens], ["dec", "start", "target"], ["F", "g", "envelope", "J"]
     )
     plain_fold = plain_step.mapaccum("plain_fold", N)
     Zq, Uq, _ = plain_fold(z0, refs_all, ca.repmat(ca.DM(p_nom), 1, N))
-    zs, rs = ca.MX.sym("zs", NZ), ca.MX.sym("rs", NREF)
-    uT_plain = ca.Function(
-        "final_u_plain",
-        [zs, rs],
-        [lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)[0]],
-    )
     Zq_all = ca.horzcat(z0, Zq)
-    Uq_all = ca.horzcat(Uq, uT_plain(Zq[:, N - 1], ref_T))
-    F_e2log_q, _, g_q, _ = path_terms(Zq_all, Uq_all)
-    plain_out = ca.vertcat(F_e2log_q, g_q)
-    plain_part = ca.Function("plain_part", ins, [plain_out])
-    J_plain = plain_part.reverse(1 + N_CONSTRAINTS)(dec, start, target, plain_out, ca.DM.eye(1 + N_CONSTRAINTS))[0]
-    fns["jac_plain"] = ca.Function("jac_plain", ins, [plain_out, J_plain.T], ["dec", "start", "target"], ["Fg", "J"])
+    J_plain = dec_rows(
+        [("e2log", 1), ("rotor", 1), ("end_sq", 1), ("envelope", 1)],
+        (Zq_all, ca.DM.zeros(NZ * NP, N + 1), Uq, ca.DM.zeros(NU * NP, N)),
+        rev_plain.mapaccum("plain_back", N, 1),
+        lambda m: (ca.DM.zeros(NZ * m, 1),),
+        lambda sZ, _sS, sU, _sTH: (Zq_all[:, back], refs_all[:, back], sZ[:, after], sU[:, back]),
+    )
+    fns["jac_plain"] = ca.Function("jac_plain", ins, [J_plain], ["dec", "start", "target"], ["J"])
     fns["nominal"] = ca.Function(
         "nominal",
         [dec, start, target],
@@ -577,8 +660,9 @@ class CompiledFlight:
     Functions (all numpy in, numpy out):
       * ``objectives(z, start, target) -> (F (3,), g (5,))``
       * ``evaluate(z, start, target) -> (F, g, envelope (7,))``: also each envelope family's true max
-      * ``jacobian(z, start, target) -> (F, g, J (8, n_dec))``: exact d(F, g)/dz (two reverse sweeps)
-      * ``vjp(z, start, target, seeds (8, k)) -> (F, g, rows (k, n_dec))``: seeds^T d(F, g)/dz
+      * ``jacobian(z, start, target) -> (F, g, J (6, n_dec))``: exact gradients of
+        :data:`GRADIENT_ROWS` (two reverse sweeps); ``evaluate_with_jacobian`` adds the envelope
+      * ``vjp(z, start, target, seeds (6, k)) -> (F, g, rows (k, n_dec))``: seeds^T J
       * ``nominal(z, start, target) -> dict`` of the nominal flight with sensitivities
       * ``perturbed(z, start, target, P (2, M)) -> dict`` Monte-Carlo flights (M = evaluation.flights)
       * ``flight(z, start, target, p) -> dict`` one flight at parameters p, full states
@@ -632,17 +716,22 @@ class CompiledFlight:
         return np.asarray(F).ravel(), np.asarray(g).ravel(), np.asarray(env).ravel()
 
     def jacobian(self, z, start, target) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """F (3,), g (5,) and the exact Jacobian d(F, g)/dz (8, n_dec)."""
-        Fs, Js = self._fns["jac_sens"](z, start, target)
-        Fg, Jp = self._fns["jac_plain"](z, start, target)
-        Fs, Fg = np.asarray(Fs).ravel(), np.asarray(Fg).ravel()
-        F = np.concatenate([Fs, Fg[:1]])
-        return F, Fg[1:], np.vstack([np.asarray(Js), np.asarray(Jp)])
+        """F (3,), g (5,) and the exact gradients of :data:`GRADIENT_ROWS` (6, n_dec)."""
+        F, g, _, J = self.evaluate_with_jacobian(z, start, target)
+        return F, g, J
+
+    def evaluate_with_jacobian(self, z, start, target) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate`'s (F, g, envelope), the same numbers to the bit, and the exact gradients
+        of :data:`GRADIENT_ROWS` (6, n_dec): what one optimiser iterate needs, in two calls."""
+        F, g, env, Js = self._fns["jac_sens"](z, start, target)
+        Jp = self._fns["jac_plain"](z, start, target)
+        J = np.vstack([np.asarray(Js), np.asarray(Jp)])
+        return np.asarray(F).ravel(), np.asarray(g).ravel(), np.asarray(env).ravel(), J
 
     def vjp(self, z, start, target, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """F (3,), g (5,) and seeds^T d(F, g)/dz for seed columns (8, k): rows (k, n_dec)."""
+        """F (3,), g (5,) and seeds^T J for seed columns (6, k) over :data:`GRADIENT_ROWS`: (k, n_dec)."""
         F, g, J = self.jacobian(z, start, target)
-        return F, g, np.asarray(seeds, float).reshape(3 + N_CONSTRAINTS, -1).T @ J
+        return F, g, np.asarray(seeds, float).reshape(len(GRADIENT_ROWS), -1).T @ J
 
     def nominal(self, z, start, target) -> dict[str, np.ndarray]:
         out = self._fns["nominal"](z, start, target)

@@ -219,26 +219,40 @@ class _Evaluator:
     def values(self, x):
         key = x.tobytes()
         if self._key_vals != key:
-            # the first point (x0) is always evaluated, so even a cancelled run has a best point
-            if self.cancel is not None and self.evaluations and self.cancel():
-                raise Cancelled()
-            F, g, env = self.flight.evaluate(self.z_of(x), self.start, self.target)
-            self._vals = (F, g)
-            self._key_vals = key
-            self._record(x, F, g, env)
+            self._check_cancel()
+            self._new_values(x, key, *self.flight.evaluate(self.z_of(x), self.start, self.target))
         return self._vals
 
     def gradients(self, x):
-        """(F, g, dF/dx (3, n), d g_rotor/dx (n,), d ||e||^2/dx (n,), d g_env/dx (n,)), scaled variables."""
+        """(F, g, dF/dx (3, n), d g_rotor/dx (n,), d ||e||^2/dx (n,), d g_env/dx (n,)), scaled variables.
+
+        One call gives the values too (the same numbers as :meth:`values`), so an iterate whose
+        gradient the solver asks for first costs no separate evaluation.
+        """
         key = x.tobytes()
         if self._key_grad != key:
-            F, g = self.values(x)
-            _, _, J = self.flight.jacobian(self.z_of(x), self.start, self.target)
-            J = J * self.span  # chain rule to the scaled variables
-            self._grads = (F, g, J[0:3], J[3], 2.0 * g[1:4] @ J[4:7], J[7])
+            if self._key_vals == key:
+                F, g = self._vals
+                _, _, J = self.flight.jacobian(self.z_of(x), self.start, self.target)
+            else:
+                self._check_cancel()
+                F, g, env, J = self.flight.evaluate_with_jacobian(self.z_of(x), self.start, self.target)
+                self._new_values(x, key, F, g, env)
+            J = J * self.span  # chain rule to the scaled variables (rows: flight.GRADIENT_ROWS)
+            self._grads = (F, g, J[0:3], J[3], J[4], J[5])
             self._key_grad = key
             self.gradient_evaluations += 1
         return self._grads
+
+    def _check_cancel(self):
+        # the first point (x0) is always evaluated, so even a cancelled run has a best point
+        if self.cancel is not None and self.evaluations and self.cancel():
+            raise Cancelled()
+
+    def _new_values(self, x, key, F, g, env):
+        self._vals = (F, g)
+        self._key_vals = key
+        self._record(x, F, g, env)
 
     def constraint_values(self, g):
         """Scaled constraints (rotor KS, end, envelope KS) <= 0 as the solver sees them
