@@ -384,200 +384,238 @@ class SymbolicFlight:
     functions: dict[str, ca.Function]
 
 
-def build_symbolic(s: FlightStructure) -> SymbolicFlight:
-    """Build every MX function of a structure (see :class:`CompiledFlight` for signatures)."""
-    preset, d, n, N = s.preset, s.degree, s.pieces, s.n_steps
-    sens_step, plain_step = _step_functions(s)
-    C_int, C_start, C_final = _control_point_operator(s)
-    p_nom = preset.vehicle.p_nominal
-    scale = p_nom if preset.metrics.sensitivity_scaling == "relative" else np.ones(NP)  # column scales D
-    v = preset.vehicle
-    u_max, u_min = v.u_max, v.u_min
-    u_range = u_max - u_min
-    margin, beta = preset.planning.rotor_margin, preset.planning.constraint_sharpness
+class _FlightGraph:
+    """The MX graph of one structure, built in named steps: the reference from the decision vector,
+    the nominal flight with sensitivities, the metrics and constraints of a flown path, the two
+    reverse sweeps, and the Monte-Carlo flights."""
 
-    dec = ca.MX.sym("dec", s.n_dec)
-    start, target = ca.MX.sym("start", 4), ca.MX.sym("target", 4)
-    p_plant = ca.MX.sym("p", NP)
-    a, offset = dec[: s.layout.size], dec[s.layout.size :]
-    final = target + ca.vertcat(offset, 0)
-    cps = C_int @ a + C_start @ start + C_final @ final  # (n*(d+1)*4,) piece-major
-    cp_pieces = ca.reshape(cps, (d + 1) * 4, n)
-    refs_all = _reference_function(s).map(n)(cp_pieces)  # (30, N): stage references of every step
-    cp_last = cp_pieces[:, n - 1]
-    ref_T = _final_reference(s, cp_last)  # the reference at t = T
-    ref_samples = _reference_at_samples(s, cp_pieces)  # envelope: reference and derivatives at t_k
-    z0 = ca.vertcat(start[0:3], ca.DM.zeros(3, 1), ca.cos(start[3] / 2), 0, 0, ca.sin(start[3] / 2), ca.DM.zeros(6, 1))
+    def __init__(self, s: FlightStructure):
+        self.s, self.preset, self.N = s, s.preset, s.n_steps
+        self.sens_step, self.plain_step = _step_functions(s)
+        self.p_nom = self.preset.vehicle.p_nominal
+        self.dec = ca.MX.sym("dec", s.n_dec)
+        self.start, self.target = ca.MX.sym("start", 4), ca.MX.sym("target", 4)
+        self.ins = [self.dec, self.start, self.target]
+        self._reference()
+        self._final_sample()
+        self._windows()
 
-    # controller output and Theta at the final sample t = T
-    zs, Ss, rs = ca.MX.sym("zs", NZ), ca.MX.sym("Ss", NZ * NP), ca.MX.sym("rs", NREF)
-    uT_sym, _ = lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(p_nom), vehicle=v, gains=preset.controller)
-    thT_sym = ca.jacobian(uT_sym, zs) @ ca.reshape(Ss, NZ, NP)
-    fT = ca.Function("final_u", [zs, Ss, rs], [uT_sym, ca.reshape(thT_sym, NU * NP, 1)])
+    # ------------------------------------------------------------------ reference and start
+    def _reference(self):
+        s, d, n = self.s, self.s.degree, self.s.pieces
+        C_int, C_start, C_final = _control_point_operator(s)
+        a, offset = self.dec[: s.layout.size], self.dec[s.layout.size :]
+        final = self.target + ca.vertcat(offset, 0)
+        cps = C_int @ a + C_start @ self.start + C_final @ final  # (n*(d+1)*4,) piece-major
+        cp_pieces = ca.reshape(cps, (d + 1) * 4, n)
+        self.refs_all = _reference_function(s).map(n)(cp_pieces)  # (30, N): stage references of every step
+        self.ref_T = _final_reference(s, cp_pieces[:, n - 1])  # the reference at t = T
+        self.ref_samples = _reference_at_samples(s, cp_pieces)  # envelope: reference and derivatives at t_k
+        st = self.start
+        self.z0 = ca.vertcat(st[0:3], ca.DM.zeros(3, 1), ca.cos(st[3] / 2), 0, 0, ca.sin(st[3] / 2), ca.DM.zeros(6, 1))
 
-    def nominal_flight():
-        fold = sens_step.mapaccum("sens_fold", N, 2)  # both z and S are accumulators
-        Z, Sa, U, TH = fold(z0, ca.DM.zeros(NZ * NP, 1), refs_all)
-        uT, thT = fT(Z[:, N - 1], Sa[:, N - 1], ref_T)
-        Z_all = ca.horzcat(z0, Z)
-        S_all = ca.horzcat(ca.DM.zeros(NZ * NP, 1), Sa)
-        U_all = ca.horzcat(U, uT)
-        TH_all = ca.horzcat(TH, thT)
-        REF_all = ca.horzcat(refs_all[0:NREF, :], ref_T)
-        return Z_all, S_all, U_all, TH_all, REF_all
+    def _final_sample(self):
+        """Controller output and Theta at the final sample t = T."""
+        v = self.preset.vehicle
+        zs, Ss, rs = ca.MX.sym("zs", NZ), ca.MX.sym("Ss", NZ * NP), ca.MX.sym("rs", NREF)
+        uT, _ = lee_control(zs[0:NX], zs[NX:NZ], rs, ca.DM(self.p_nom), vehicle=v, gains=self.preset.controller)
+        thT = ca.jacobian(uT, zs) @ ca.reshape(Ss, NZ, NP)
+        self.fT = ca.Function("final_u", [zs, Ss, rs], [uT, ca.reshape(thT, NU * NP, 1)])
 
-    def sens_norms(S_all, TH_all):
-        # Frobenius norms column by column of the stacked sensitivities (vectorised in MX)
+    def _windows(self):
+        """E2LOG: window Gramians at the nominal states, u held at the window start."""
+        metrics = self.preset.metrics
+        self.window_idx = list(range(0, self.N, self.s.window_steps))
+        W_fn = observability.window_gramian_function(self.preset.vehicle, metrics)
+        xk, uk, pk = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("p", NP)
+        Wk = W_fn(xk, uk, pk)
+        lam_k = observability.window_lambda_min(Wk, self.p_nom, metrics)
+        # the block variant needs only the parameter block summed: SX drops everything else
+        self.block_only = metrics.e2log_variant == "block"
+        W_out = Wk[NX:, NX:] if self.block_only else Wk
+        win = ca.Function("window", [xk, uk, pk], [W_out, lam_k])
+        self.win_map = win.map("window_map", "serial", len(self.window_idx), [2], [0])
+
+    # ------------------------------------------------------------------ flight and its metrics
+    def nominal_flight(self):
+        """(Z, S, U, TH, REF) at every sample t_0 .. t_N of the nominal flight with sensitivities."""
+        N = self.N
+        fold = self.sens_step.mapaccum("sens_fold", N, 2)  # both z and S are accumulators
+        Z, Sa, U, TH = fold(self.z0, ca.DM.zeros(NZ * NP, 1), self.refs_all)
+        uT, thT = self.fT(Z[:, N - 1], Sa[:, N - 1], self.ref_T)
+        return (
+            ca.horzcat(self.z0, Z),
+            ca.horzcat(ca.DM.zeros(NZ * NP, 1), Sa),
+            ca.horzcat(U, uT),
+            ca.horzcat(TH, thT),
+            ca.horzcat(self.refs_all[0:NREF, :], self.ref_T),
+        )
+
+    def sens_norms(self, S_all, TH_all):
+        """Frobenius norms column by column of the scaled position and input sensitivities."""
+        p = self.preset
+        scale = self.p_nom if p.metrics.sensitivity_scaling == "relative" else np.ones(NP)  # column scales D
         S3 = ca.vertcat(*[S_all[j * NZ : j * NZ + 3, :] * float(scale[j]) for j in range(NP)])
         T4 = ca.vertcat(*[TH_all[j * NU : (j + 1) * NU, :] * float(scale[j]) for j in range(NP)])
-        pi_n = ca.sqrt(ca.sum1(S3**2) + 1e-30)
-        th_n = ca.sqrt(ca.sum1(T4**2) + 1e-30)
-        return pi_n, th_n
+        return ca.sqrt(ca.sum1(S3**2) + 1e-30), ca.sqrt(ca.sum1(T4**2) + 1e-30)
 
-    def trapz(row):
-        return s.dt * (ca.sum2(row) - 0.5 * (row[0] + row[row.shape[1] - 1]))
+    def trapz(self, row):
+        return self.s.dt * (ca.sum2(row) - 0.5 * (row[0] + row[row.shape[1] - 1]))
 
-    Z_all, S_all, U_all, TH_all, REF_all = nominal_flight()
-    pi_n, th_n = sens_norms(S_all, TH_all)
-    F_pi, F_theta = trapz(pi_n), trapz(th_n)
-
-    # E2LOG: window Gramians at the nominal states, u held at the window start
-    w = s.window_steps
-    idx = list(range(0, N, w))
-    W_fn = observability.window_gramian_function(preset.vehicle, preset.metrics)
-    xk, uk, pk = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("p", NP)
-    Wk = W_fn(xk, uk, pk)
-    lam_k = observability.window_lambda_min(Wk, p_nom, preset.metrics)
-    # the block variant needs only the parameter block summed: SX drops everything else
-    block_only = preset.metrics.e2log_variant == "block"
-    W_out = Wk[NX:, NX:] if block_only else Wk
-    win = ca.Function("window", [xk, uk, pk], [W_out, lam_k])
-    win_map = win.map("window_map", "serial", len(idx), [2], [0])
-
-    def path_terms(Z_path, U_path):
+    def path_terms(self, Z_path, U_path):
         """F_E2LOG, per-window lambda_min, the constraints g and the envelope maxima from a path."""
-        W_sum, lam = win_map(Z_path[0:NX, idx], U_path[:, idx], ca.DM(p_nom))
-        if block_only:
+        p, v, N = self.preset, self.preset.vehicle, self.N
+        margin, beta = p.planning.rotor_margin, p.planning.constraint_sharpness
+        W_sum, lam = self.win_map(Z_path[0:NX, self.window_idx], U_path[:, self.window_idx], ca.DM(self.p_nom))
+        if self.block_only:
             W_O = ca.MX(NX + NP, NX + NP)
             W_O[NX:, NX:] = W_sum
         else:
             W_O = W_sum
-        g_hi = (U_path - u_max) / u_range + margin
-        g_lo = (u_min - U_path) / u_range + margin
+        u_range = v.u_max - v.u_min
+        g_hi = (U_path - v.u_max) / u_range + margin
+        g_lo = (v.u_min - U_path) / u_range + margin
         g_rotor = _ks_max(ca.vertcat(g_hi, g_lo), beta)
-        g_end = Z_path[0:3, N] - target[0:3]
-        g_env, env_max = _envelope_rows(s, Z_path, U_path, ref_samples, beta)
-        F_e2 = observability.e2log_cost(W_O, p_nom, preset.metrics)
+        g_end = Z_path[0:3, N] - self.target[0:3]
+        g_env, env_max = _envelope_rows(self.s, Z_path, U_path, self.ref_samples, beta)
+        F_e2 = observability.e2log_cost(W_O, self.p_nom, p.metrics)
         return F_e2, lam, ca.vertcat(g_rotor, g_end, g_env), env_max
 
-    F_e2log, lam_windows, g, env_max = path_terms(Z_all, U_all)
-    F = ca.vertcat(F_pi, F_theta, F_e2log)
+    # ------------------------------------------------------------------ gradients
+    def heads(self) -> dict[str, ca.Function]:
+        """What maps a flown path (Z, S, U, TH) and the decision to each group of gradient rows:
+        one function per group, so a reverse sweep visits only the graph of its own rows."""
+        N = self.N
+        Zh, Sh = ca.MX.sym("Z", NZ, N + 1), ca.MX.sym("S", NZ * NP, N + 1)
+        Uh, THh = ca.MX.sym("U", NU, N), ca.MX.sym("TH", NU * NP, N)
+        uT, thT = self.fT(Zh[:, N], Sh[:, N], self.ref_T)
+        pi_n, th_n = self.sens_norms(Sh, ca.horzcat(THh, thT))
+        F_e2, _, g, _ = self.path_terms(Zh, ca.horzcat(Uh, uT))
+        head_in = [Zh, Sh, Uh, THh, *self.ins]
+        return {
+            "sens": ca.Function("head_sens", head_in, [ca.vertcat(self.trapz(pi_n), self.trapz(th_n))]),
+            "e2log": ca.Function("head_e2log", head_in, [F_e2]),
+            "rotor": ca.Function("head_rotor", head_in, [g[0]]),
+            "end_sq": ca.Function("head_end_sq", head_in, [ca.sumsqr(g[1:4])]),
+            "envelope": ca.Function("head_envelope", head_in, [g[4]]),
+        }
 
-    fns = {}
-    fns["objectives"] = ca.Function(
-        "objectives", [dec, start, target], [F, g, env_max], ["dec", "start", "target"], ["F", "g", "envelope"]
-    )
-
-    # The optimiser's gradient rows (GRADIENT_ROWS) in two reverse sweeps, each after a single
-    # forward pass (CasADi's own reverse of a fold recomputes the forward pass; the sensitivity
-    # sweep's forward pass also gives the values of `objectives`, to the bit). Only F_Pi and
-    # F_Theta depend on the sensitivities: their 2 rows go backwards through the sensitivity
-    # recursion; the other 4 depend on the states alone and go backwards through the plain flight
-    # (4 directions: the end condition enters as ||e||^2, not as 3 rows; docs/DESIGN.md §9).
-    ins = [dec, start, target]
-    Zh, Sh = ca.MX.sym("Z", NZ, N + 1), ca.MX.sym("S", NZ * NP, N + 1)
-    Uh, THh = ca.MX.sym("U", NU, N), ca.MX.sym("TH", NU * NP, N)
-    uT_h, thT_h = fT(Zh[:, N], Sh[:, N], ref_T)
-    pi_h, th_h = sens_norms(Sh, ca.horzcat(THh, thT_h))
-    F_e2_h, _, g_h, _ = path_terms(Zh, ca.horzcat(Uh, uT_h))
-    head_in = [Zh, Sh, Uh, THh, dec, start, target]
-    # one function per group of rows: a reverse sweep only visits the graph of its own rows
-    heads = {
-        "sens": ca.Function("head_sens", head_in, [ca.vertcat(trapz(pi_h), trapz(th_h))]),
-        "e2log": ca.Function("head_e2log", head_in, [F_e2_h]),
-        "rotor": ca.Function("head_rotor", head_in, [g_h[0]]),
-        "end_sq": ca.Function("head_end_sq", head_in, [ca.sumsqr(g_h[1:4])]),
-        "envelope": ca.Function("head_envelope", head_in, [g_h[4]]),
-    }
-    refs_of = ca.Function("refs_of", ins, [refs_all])
-    back = list(range(N - 1, -1, -1))  # the reverse sweep visits steps N-1 .. 0
-    after = [k + 1 for k in back]  # ... and seeds each with the adjoint of its output z_{k+1}
-
-    def dec_rows(groups, nominal, fold, accumulators, step_inputs):
+    def dec_rows(self, heads, groups, nominal, fold, accumulators, step_inputs):
         """d(rows)/d dec (rows, n_dec) of head groups [(name, rows)] at the forward pass ``nominal``
-        (Z, S, U, TH): each head's direct dependence plus the way back through the flight."""
+        (Z, S, U, TH): each head's direct dependence plus the way back through the flight, a
+        reverse-time ``fold`` of one backward step fed by ``step_inputs(seeds)``."""
+        N, ins = self.N, self.ins
         nadj = sum(n for _, n in groups)
         adj = [heads[name].reverse(n)(*nominal, *ins, ca.DM.zeros(n, 1), ca.DM.eye(n)) for name, n in groups]
         seeds = [_per_step(ca.horzcat(*[a[i] for a in adj]), nadj) for i in range(4)]  # Z, S, U, TH
+        back = list(range(N - 1, -1, -1))
         a_ref = fold(*accumulators(nadj), *step_inputs(*seeds))[-1][:, back]  # (30 nadj, N), step order
         a_ref = ca.horzcat(*[a_ref[i * NSTAGE_REF : (i + 1) * NSTAGE_REF, :] for i in range(nadj)])
+        refs_of = ca.Function("refs_of", ins, [self.refs_all])
         via_refs = refs_of.reverse(nadj)(*ins, ca.DM.zeros(NSTAGE_REF, N), a_ref)[0]
         return (ca.horzcat(*[a[4] for a in adj]) + via_refs).T
 
-    rev_sens, rev_plain = _reverse_steps(s, 2, N_PLAIN_ROWS)
-    J_sens = dec_rows(
-        [("sens", 2)],
-        (Z_all, S_all, U_all[:, :N], TH_all[:, :N]),
-        rev_sens.mapaccum("sens_back", N, 2),
-        lambda m: (ca.DM.zeros(NZ * m, 1), ca.DM.zeros(NZ * NP * m, 1)),
-        lambda sZ, sS, sU, sTH: (
-            Z_all[:, back],
-            S_all[:, back],
-            refs_all[:, back],
-            sZ[:, after],
-            sS[:, after],
-            sU[:, back],
-            sTH[:, back],
+    def gradient_rows(self, Z_all, S_all, U_all, TH_all):
+        """The optimiser's gradient rows (GRADIENT_ROWS) in two reverse sweeps, each after a single
+        forward pass (CasADi's own reverse of a fold recomputes the forward pass; docs/DESIGN.md §9).
+
+        Only F_Pi and F_Theta depend on the sensitivities: their 2 rows go backwards through the
+        sensitivity recursion at the states of ``Z_all`` (the forward pass that also gives the
+        values); the other 4 depend on the states alone and go backwards through the plain flight
+        (4 directions: the end condition enters as ||e||^2, not as 3 rows). Returns (J_sens (2, n),
+        J_plain (4, n)).
+        """
+        N, refs = self.N, self.refs_all
+        heads = self.heads()
+        rev_sens, rev_plain = _reverse_steps(self.s, 2, N_PLAIN_ROWS)
+        back = list(range(N - 1, -1, -1))  # the reverse sweep visits steps N-1 .. 0
+        after = [k + 1 for k in back]  # ... and seeds each with the adjoint of its output z_{k+1}
+        J_sens = self.dec_rows(
+            heads,
+            [("sens", 2)],
+            (Z_all, S_all, U_all[:, :N], TH_all[:, :N]),
+            rev_sens.mapaccum("sens_back", N, 2),
+            lambda m: (ca.DM.zeros(NZ * m, 1), ca.DM.zeros(NZ * NP * m, 1)),
+            lambda sZ, sS, sU, sTH: (
+                Z_all[:, back],
+                S_all[:, back],
+                refs[:, back],
+                sZ[:, after],
+                sS[:, after],
+                sU[:, back],
+                sTH[:, back],
+            ),
+        )
+        Zq, Uq, _ = self.plain_step.mapaccum("plain_fold", N)(self.z0, refs, ca.repmat(ca.DM(self.p_nom), 1, N))
+        Zq_all = ca.horzcat(self.z0, Zq)
+        J_plain = self.dec_rows(
+            heads,
+            [("e2log", 1), ("rotor", 1), ("end_sq", 1), ("envelope", 1)],
+            (Zq_all, ca.DM.zeros(NZ * NP, N + 1), Uq, ca.DM.zeros(NU * NP, N)),
+            rev_plain.mapaccum("plain_back", N, 1),
+            lambda m: (ca.DM.zeros(NZ * m, 1),),
+            lambda sZ, _sS, sU, _sTH: (Zq_all[:, back], refs[:, back], sZ[:, after], sU[:, back]),
+        )
+        return J_sens, J_plain
+
+    # ------------------------------------------------------------------ Monte Carlo
+    def flight_functions(self) -> dict[str, ca.Function]:
+        """Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight
+        count, and one flight at given parameters with its full states. The references, start
+        state and final reference are shared: computed once, outside the map."""
+        N, preset = self.N, self.preset
+        plain_fold = self.plain_step.mapaccum("plain_fold", N)
+        p_plant = ca.MX.sym("p", NP)
+        refs_in, z0_in, refT_in = ca.MX.sym("refs", NSTAGE_REF, N), ca.MX.sym("z0", NZ), ca.MX.sym("ref_T", NREF)
+
+        def error_row(Zp, Ep, ref_end):
+            """Position error at every sample: the fold's per-step errors and the one at t = T."""
+            return ca.horzcat(Ep, ca.sqrt(ca.sumsqr(Zp[0:3, N - 1] - ref_end[0:3]) + 1e-30))
+
+        Zp, Up, Ep = plain_fold(z0_in, refs_in, ca.repmat(p_plant, 1, N))
+        err_row = error_row(Zp, Ep, refT_in)
+        mean_err = self.trapz(err_row) / preset.trajectory.duration_s
+        single = ca.Function(
+            "perturbed_one",
+            [refs_in, z0_in, refT_in, p_plant],
+            [mean_err, ca.mmax(err_row), ca.mmax(Up), Zp[:, N - 1]],
+        )
+        M = preset.evaluation.flights
+        P_plant = ca.MX.sym("P", NP, M)
+        batch = single.map("perturbed_map", "serial", M, [0, 1, 2], [])(self.refs_all, self.z0, self.ref_T, P_plant)
+        Zf, Uf, Ef = plain_fold(self.z0, self.refs_all, ca.repmat(p_plant, 1, N))
+        return {
+            "perturbed": ca.Function("perturbed", [*self.ins, P_plant], batch),
+            "flight": ca.Function(
+                "flight",
+                [*self.ins, p_plant],
+                [ca.horzcat(self.z0, Zf), ca.horzcat(Uf, Uf[:, N - 1]), error_row(Zf, Ef, self.ref_T)],
+            ),
+        }
+
+
+def build_symbolic(s: FlightStructure) -> SymbolicFlight:
+    """Build every MX function of a structure (see :class:`CompiledFlight` for signatures)."""
+    graph = _FlightGraph(s)
+    names = ["dec", "start", "target"]
+    Z_all, S_all, U_all, TH_all, REF_all = graph.nominal_flight()
+    pi_n, th_n = graph.sens_norms(S_all, TH_all)
+    F_e2log, lam_windows, g, env_max = graph.path_terms(Z_all, U_all)
+    F = ca.vertcat(graph.trapz(pi_n), graph.trapz(th_n), F_e2log)
+    J_sens, J_plain = graph.gradient_rows(Z_all, S_all, U_all, TH_all)
+    fns = {
+        "objectives": ca.Function("objectives", graph.ins, [F, g, env_max], names, ["F", "g", "envelope"]),
+        "jac_sens": ca.Function("jac_sens", graph.ins, [F, g, env_max, J_sens], names, ["F", "g", "envelope", "J"]),
+        "jac_plain": ca.Function("jac_plain", graph.ins, [J_plain], names, ["J"]),
+        "nominal": ca.Function(
+            "nominal",
+            graph.ins,
+            [Z_all, U_all, REF_all, pi_n, th_n, lam_windows, F, g, S_all, env_max],
+            names,
+            ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S", "envelope"],
         ),
-    )
-    fns["jac_sens"] = ca.Function(
-        "jac_sens", ins, [F, g, env_max, J_sens], ["dec", "start", "target"], ["F", "g", "envelope", "J"]
-    )
-    plain_fold = plain_step.mapaccum("plain_fold", N)
-    Zq, Uq, _ = plain_fold(z0, refs_all, ca.repmat(ca.DM(p_nom), 1, N))
-    Zq_all = ca.horzcat(z0, Zq)
-    J_plain = dec_rows(
-        [("e2log", 1), ("rotor", 1), ("end_sq", 1), ("envelope", 1)],
-        (Zq_all, ca.DM.zeros(NZ * NP, N + 1), Uq, ca.DM.zeros(NU * NP, N)),
-        rev_plain.mapaccum("plain_back", N, 1),
-        lambda m: (ca.DM.zeros(NZ * m, 1),),
-        lambda sZ, _sS, sU, _sTH: (Zq_all[:, back], refs_all[:, back], sZ[:, after], sU[:, back]),
-    )
-    fns["jac_plain"] = ca.Function("jac_plain", ins, [J_plain], ["dec", "start", "target"], ["J"])
-    fns["nominal"] = ca.Function(
-        "nominal",
-        [dec, start, target],
-        [Z_all, U_all, REF_all, pi_n, th_n, lam_windows, F, g, S_all, env_max],
-        ["dec", "start", "target"],
-        ["Z", "U", "REF", "pi_norm", "theta_norm", "lambda_min", "F", "g", "S", "envelope"],
-    )
-
-    # Perturbed flights (Monte Carlo): no sensitivities, batched over the preset's flight count.
-    # The references, start state and final reference are shared: computed once, outside the map.
-    refs_in, z0_in, refT_in = ca.MX.sym("refs", NSTAGE_REF, N), ca.MX.sym("z0", NZ), ca.MX.sym("ref_T", NREF)
-
-    def error_row(Zp, Ep, ref_end):
-        """Position error at every sample: the fold's per-step errors and the one at t = T."""
-        return ca.horzcat(Ep, ca.sqrt(ca.sumsqr(Zp[0:3, N - 1] - ref_end[0:3]) + 1e-30))
-
-    Zp, Up, Ep = plain_fold(z0_in, refs_in, ca.repmat(p_plant, 1, N))
-    err_row = error_row(Zp, Ep, refT_in)
-    mean_err = trapz(err_row) / preset.trajectory.duration_s
-    single = ca.Function(
-        "perturbed_one",
-        [refs_in, z0_in, refT_in, p_plant],
-        [mean_err, ca.mmax(err_row), ca.mmax(Up), Zp[:, N - 1]],
-    )
-    M = preset.evaluation.flights
-    P_plant = ca.MX.sym("P", NP, M)
-    batch = single.map("perturbed_map", "serial", M, [0, 1, 2], [])(refs_all, z0, ref_T, P_plant)
-    fns["perturbed"] = ca.Function("perturbed", [dec, start, target, P_plant], batch)
-    Zf, Uf, Ef = plain_fold(z0, refs_all, ca.repmat(p_plant, 1, N))
-    fns["flight"] = ca.Function(
-        "flight",
-        [dec, start, target, p_plant],
-        [ca.horzcat(z0, Zf), ca.horzcat(Uf, Uf[:, N - 1]), error_row(Zf, Ef, ref_T)],
-    )
+        **graph.flight_functions(),
+    }
     return SymbolicFlight(functions=fns)
 
 
