@@ -304,48 +304,85 @@ def optimize(
 ) -> OptimizationResult:
     """Minimise ``goal`` from ``z0`` under the rotor-limit and end-on-target constraints."""
     t0 = time.perf_counter()
+    if method not in ("gradient", "cobyla"):
+        raise ValueError(f"optimizer: {method!r} is not allowed; expected 'gradient' or 'cobyla'")
     lo, hi = decision_bounds(flight)
     start, target = np.asarray(start, float), np.asarray(target, float)
     x0 = np.clip((np.asarray(z0, float) - lo) / (hi - lo), 0.0, 1.0)
     ev = _Evaluator(flight, start, target, goal, lo, hi, cancel, progress, label)
-    n = x0.size
-    epigraph = method == "gradient" and goal.kind in ("tchebycheff", "achievement")
-    if method not in ("gradient", "cobyla"):
-        raise ValueError(f"optimizer: {method!r} is not allowed; expected 'gradient' or 'cobyla'")
-
     F0, _ = ev.values(x0)
     if not np.all(np.isfinite(F0)):
         return _result(ev, Status.DIVERGED, "the initial trajectory's closed loop diverged", method, t0, x0)
+    problem = _NloptProblem(ev, goal, method, x0, F0)
+    opt, xs = problem.solver(max_evals, max_time_s, xtol_rel, ftol_rel)
+    status, message = _run(opt, xs, ev)
+    return _result(ev, status, message, method, t0, x0)
 
-    lam = tch.scales(goal.weights, goal.utopia, goal.nadir)
-    aug = goal.rho * tch.augmentation(goal.utopia, goal.nadir, goal.normalised)
-    O = np.asarray(goal.reference if goal.kind == "achievement" else goal.utopia)  # signed: the epigraph form
-    obj_scale = 1.0
-    if method == "gradient" and goal.kind != "feasibility":
-        # SLSQP's first quasi-Newton step is the scaled gradient itself (identity Hessian): scale the
-        # objective so that this step is FIRST_STEP of the box, not a leap far outside the
-        # constraints (F_E2LOG grows without bound with aggressive flight).
-        _, _, dF0, _, _, _ = ev.gradients(x0)
-        slope = (
-            np.linalg.norm(dF0[goal.index])
-            if goal.kind == "single"
-            else np.max(np.linalg.norm(lam[:, None] * dF0, axis=1))
-        )
-        obj_scale = FIRST_STEP / max(float(slope), 1e-12)
-        if epigraph:  # scale the utility, i.e. alpha and the epigraph constraints together
-            lam, aug = lam * obj_scale, aug * obj_scale
 
-    def objective(xe, grad):
-        x = xe[:n]
-        if epigraph:
-            alpha = xe[n]
+class _NloptProblem:
+    """The NLopt callbacks of one optimisation: the objective (or the Tchebycheff epigraph), the
+    rotor / end / envelope constraints and, for constrained COP, the caps."""
+
+    def __init__(self, ev: _Evaluator, goal: Goal, method: str, x0: np.ndarray, F0: np.ndarray):
+        self.ev, self.goal, self.method, self.x0, self.F0 = ev, goal, method, x0, F0
+        self.n = x0.size
+        self.epigraph = method == "gradient" and goal.kind in ("tchebycheff", "achievement")
+        self.lam = tch.scales(goal.weights, goal.utopia, goal.nadir)
+        self.aug = goal.rho * tch.augmentation(goal.utopia, goal.nadir, goal.normalised)
+        self.O = np.asarray(goal.reference if goal.kind == "achievement" else goal.utopia)  # signed: the epigraph form
+        self.obj_scale = 1.0
+        if method == "gradient" and goal.kind != "feasibility":
+            self._scale_first_step()
+
+    def _scale_first_step(self):
+        """SLSQP's first quasi-Newton step is the scaled gradient itself (identity Hessian): scale
+        the objective so that this step is FIRST_STEP of the box, not a leap far outside the
+        constraints (F_E2LOG grows without bound with aggressive flight)."""
+        goal = self.goal
+        _, _, dF0, _, _, _ = self.ev.gradients(self.x0)
+        if goal.kind == "single":
+            slope = np.linalg.norm(dF0[goal.index])
+        else:
+            slope = np.max(np.linalg.norm(self.lam[:, None] * dF0, axis=1))
+        self.obj_scale = FIRST_STEP / max(float(slope), 1e-12)
+        if self.epigraph:  # scale the utility, i.e. alpha and the epigraph constraints together
+            self.lam, self.aug = self.lam * self.obj_scale, self.aug * self.obj_scale
+
+    def solver(self, max_evals, max_time_s, xtol_rel, ftol_rel) -> tuple[nlopt.opt, np.ndarray]:
+        """The configured NLopt solver and its starting vector."""
+        ev, n = self.ev, self.n
+        algorithm = nlopt.LD_SLSQP if self.method == "gradient" else nlopt.LN_COBYLA
+        opt = nlopt.opt(algorithm, n + (1 if self.epigraph else 0))
+        lower, upper, xs = np.zeros(n), np.ones(n), self.x0
+        if self.epigraph:
+            alpha0 = float(np.max(self.lam * (self.F0 - self.O))) + 1e-3
+            lower, upper = np.append(lower, -1e3), np.append(upper, 1e3)
+            xs = np.append(self.x0, alpha0)
+            opt.add_inequality_mconstraint(_guarded(ev, self.tcheb_constraints), np.full(3, 1e-8))
+        opt.set_lower_bounds(lower)
+        opt.set_upper_bounds(upper)
+        opt.set_min_objective(_guarded(ev, self.objective))
+        opt.add_inequality_mconstraint(_guarded(ev, self.constraints), np.full(3, 1e-7))
+        if self.goal.caps is not None:
+            opt.add_inequality_mconstraint(_guarded(ev, self.cap_constraints), np.full(3, 1e-8))
+        opt.set_maxeval(max_evals)
+        opt.set_maxtime(max_time_s)
+        opt.set_xtol_rel(xtol_rel)
+        opt.set_ftol_rel(ftol_rel)
+        if self.method == "cobyla":
+            opt.set_initial_step(np.append(np.full(n, 0.05), [0.05] if self.epigraph else []))
+        return opt, xs
+
+    def objective(self, xe, grad):
+        ev, goal, x = self.ev, self.goal, xe[: self.n]
+        if self.epigraph:
             if grad.size:
                 F, _, dF, _, _, _ = ev.gradients(x)
-                grad[:n] = aug @ dF
-                grad[n] = 1.0
+                grad[: self.n] = self.aug @ dF
+                grad[self.n] = 1.0
             else:
                 F, _ = ev.values(x)
-            return float(alpha + aug @ (F - O)) if np.all(np.isfinite(F)) else 1e30
+            return float(xe[self.n] + self.aug @ (F - self.O)) if np.all(np.isfinite(F)) else 1e30
         if goal.kind == "feasibility":
             a = np.asarray(goal.anchor)
             if grad.size:
@@ -355,97 +392,78 @@ def optimize(
             return float(np.sum((x[: a.size] - a) ** 2))
         if grad.size:
             F, _, dF, _, _, _ = ev.gradients(x)
-            grad[:] = dF[goal.index] * obj_scale
+            grad[:] = dF[goal.index] * self.obj_scale
         else:
             F, _ = ev.values(x)
         val = F[goal.index] if goal.kind == "single" else goal.value(F, x)
-        return float(val * obj_scale) if math.isfinite(val) else 1e30
+        return float(val * self.obj_scale) if math.isfinite(val) else 1e30
 
-    def constraints(result, xe, grad):
-        x = xe[:n]
+    def constraints(self, result, xe, grad):
+        ev, x = self.ev, xe[: self.n]
         if grad.size:
             _, g, _, dg_rotor, dend, dg_env = ev.gradients(x)
             grad[:] = 0.0
-            grad[0, :n] = dg_rotor
-            grad[1, :n] = dend / ev.solver_tol2
-            grad[2, :n] = dg_env
+            grad[0, : self.n] = dg_rotor
+            grad[1, : self.n] = dend / ev.solver_tol2
+            grad[2, : self.n] = dg_env
         else:
             _, g = ev.values(x)
         c = ev.constraint_values(g)
         result[:] = np.where(np.isfinite(c), c, 1e30)
 
-    def tcheb_constraints(result, xe, grad):
-        x, alpha = xe[:n], xe[n]
+    def tcheb_constraints(self, result, xe, grad):
+        ev, x, alpha = self.ev, xe[: self.n], xe[self.n]
         if grad.size:
             F, _, dF, _, _, _ = ev.gradients(x)
             grad[:] = 0.0
-            grad[:, :n] = lam[:, None] * dF
-            grad[:, n] = -1.0
+            grad[:, : self.n] = self.lam[:, None] * dF
+            grad[:, self.n] = -1.0
         else:
             F, _ = ev.values(x)
-        r = lam * (F - O) - alpha
+        r = self.lam * (F - self.O) - alpha
         result[:] = np.where(np.isfinite(r), r, 1e30)
 
-    algorithm = nlopt.LD_SLSQP if method == "gradient" else nlopt.LN_COBYLA
-    opt = nlopt.opt(algorithm, n + (1 if epigraph else 0))
-    lower, upper = np.zeros(n), np.ones(n)
-    xs = x0
-    if epigraph:
-        alpha0 = float(np.max(lam * (F0 - O))) + 1e-3
-        lower, upper = np.append(lower, -1e3), np.append(upper, 1e3)
-        xs = np.append(x0, alpha0)
-        opt.add_inequality_mconstraint(_guarded(ev, tcheb_constraints), np.full(3, 1e-8))
-    opt.set_lower_bounds(lower)
-    opt.set_upper_bounds(upper)
-    opt.set_min_objective(_guarded(ev, objective))
-    opt.add_inequality_mconstraint(_guarded(ev, constraints), np.full(3, 1e-7))
-    if goal.caps is not None:
+    def cap_constraints(self, result, xe, grad):
+        ev, goal, x = self.ev, self.goal, xe[: self.n]
+        if grad.size:
+            F, _, dF, *_ = ev.gradients(x)
+            grad[:] = 0.0
+            grad[:, : self.n] = goal.cap_jacobian(F, dF)
+        else:
+            F, _ = ev.values(x)
+        c = goal.cap_excess(F) + CAP_BACKOFF
+        result[:] = np.where(np.isfinite(c), c, 1e30)
 
-        def cap_constraints(result, xe, grad):
-            x = xe[:n]
-            if grad.size:
-                F, _, dF, *_ = ev.gradients(x)
-                grad[:] = 0.0
-                grad[:, :n] = goal.cap_jacobian(F, dF)
-            else:
-                F, _ = ev.values(x)
-            c = goal.cap_excess(F) + CAP_BACKOFF
-            result[:] = np.where(np.isfinite(c), c, 1e30)
 
-        opt.add_inequality_mconstraint(_guarded(ev, cap_constraints), np.full(3, 1e-8))
-    opt.set_maxeval(max_evals)
-    opt.set_maxtime(max_time_s)
-    opt.set_xtol_rel(xtol_rel)
-    opt.set_ftol_rel(ftol_rel)
-    if method == "cobyla":
-        opt.set_initial_step(np.append(np.full(n, 0.05), [0.05] if epigraph else []))
-    status, message = Status.CONVERGED, ""
+_NLOPT_MESSAGES = {
+    1: "success",
+    2: "stopval reached",
+    3: "ftol reached",
+    4: "xtol reached",
+    5: "evaluation limit reached",
+    6: "time limit reached",
+}
+
+
+def _run(opt: nlopt.opt, xs: np.ndarray, ev: _Evaluator) -> tuple[Status, str]:
+    """Run NLopt; its outcome as a status and message (a callback's own error is re-raised)."""
     try:
         opt.optimize(xs)
-        code = opt.last_optimize_result()
-        if code == nlopt.MAXEVAL_REACHED:
-            status = Status.MAX_EVALS
-        elif code == nlopt.MAXTIME_REACHED:
-            status = Status.MAX_TIME
-        message = {
-            1: "success",
-            2: "stopval reached",
-            3: "ftol reached",
-            4: "xtol reached",
-            5: "evaluation limit reached",
-            6: "time limit reached",
-        }.get(code, f"NLopt code {code}")
     except Cancelled:
-        status, message = Status.CANCELLED, "cancelled by the caller"
+        return Status.CANCELLED, "cancelled by the caller"
     except nlopt.RoundoffLimited:
-        status, message = Status.ROUNDOFF_LIMITED, "stopped: roundoff-limited (best point kept)"
+        return Status.ROUNDOFF_LIMITED, "stopped: roundoff-limited (best point kept)"
     except BaseException as exc:
         if ev.callback_error is not None:  # a defect in our own callbacks: surface it, never a status
             raise ev.callback_error from None
         if not isinstance(exc, RuntimeError):
             raise
-        status, message = Status.FAILED, f"NLopt failed: {exc}"  # its generic failure, e.g. a singular SLSQP step
-    return _result(ev, status, message, method, t0, x0)
+        return Status.FAILED, f"NLopt failed: {exc}"  # its generic failure, e.g. a singular SLSQP step
+    code = opt.last_optimize_result()
+    status = {nlopt.MAXEVAL_REACHED: Status.MAX_EVALS, nlopt.MAXTIME_REACHED: Status.MAX_TIME}.get(
+        code, Status.CONVERGED
+    )
+    return status, _NLOPT_MESSAGES.get(code, f"NLopt code {code}")
 
 
 def _guarded(ev: _Evaluator, callback):
