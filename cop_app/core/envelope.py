@@ -53,15 +53,7 @@ LIMIT_KEY = {
 }
 """The :class:`EnvelopeLimits` key of each family."""
 
-MEASURE_KEY = {
-    "box": "box_margin_m",
-    "tracking_error": "tracking_error_max_m",
-    "speed": "speed_max_m_s",
-    "acceleration": "acceleration_max_m_s2",
-    "tilt": "tilt_max_deg",
-    "body_rate_xy": "body_rate_xy_max_rad_s",
-    "yaw_rate": "yaw_rate_max_rad_s",
-}
+MEASURE_KEY = {**LIMIT_KEY, "box": "box_margin_m"}
 """The key of each family in :func:`measure`'s dict."""
 
 UNITS = {

@@ -190,34 +190,31 @@ def _stage_basis(s: FlightStructure) -> np.ndarray:
     Column j holds, for the RK4 stage times t_j, t_j + dt/2, t_j + dt of step j within a piece,
     the weights of the d+1 control points for the position, velocity and acceleration.
     """
-    d, h = s.degree, s.preset.trajectory.duration_s / s.pieces
     local = np.arange(s.steps_per_piece) * s.dt
+    h = s.preset.trajectory.duration_s / s.pieces
     rows = []
     for stage in (0.0, 0.5, 1.0):
         tau = np.clip(local + stage * s.dt, 0.0, h)
-        for order in range(3):
-            weights = np.empty((d + 1, tau.size))
-            for j in range(d + 1):
-                cp = np.zeros((1, d + 1, 4))
-                cp[0, j, 0] = 1.0
-                weights[j] = PiecewiseBezier(control_points=cp, duration_s=h).evaluate(tau, order)[:, 0]
-            rows.append(weights)
+        rows += [_bernstein(s, tau, order) for order in range(3)]
     return np.vstack(rows)
+
+
+def _bernstein(s: FlightStructure, tau: np.ndarray, order: int) -> np.ndarray:
+    """(d+1, len(tau)) weights of the d+1 control points of one piece in the ``order``-th time
+    derivative of the curve at local times ``tau`` (s)."""
+    d, h = s.degree, s.preset.trajectory.duration_s / s.pieces
+    weights = np.empty((d + 1, tau.size))
+    for j in range(d + 1):
+        cp = np.zeros((1, d + 1, 4))
+        cp[0, j, 0] = 1.0
+        weights[j] = PiecewiseBezier(control_points=cp, duration_s=h).evaluate(tau, order)[:, 0]
+    return weights
 
 
 def _sample_basis(s: FlightStructure, local_s: np.ndarray) -> list[np.ndarray]:
     """(d+1, len(local_s)) Bernstein weights of the position and its first three time derivatives
     at local times ``local_s`` (s) of one piece."""
-    d, h = s.degree, s.preset.trajectory.duration_s / s.pieces
-    out = []
-    for order in range(4):
-        weights = np.empty((d + 1, local_s.size))
-        for j in range(d + 1):
-            cp = np.zeros((1, d + 1, 4))
-            cp[0, j, 0] = 1.0
-            weights[j] = PiecewiseBezier(control_points=cp, duration_s=h).evaluate(local_s, order)[:, 0]
-        out.append(weights)
-    return out
+    return [_bernstein(s, local_s, order) for order in range(4)]
 
 
 def _reference_at_samples(s: FlightStructure, cp_pieces) -> list:
