@@ -269,7 +269,7 @@ def test_campaign_command_sets_the_optimizer_and_the_cop_mode(
             preset, np.zeros((0, 4)), 0, 0, None, [], [], report.findings([]), 0.0, {"report": tmp_path}, "complete"
         )
 
-    monkeypatch.setattr(campaign, "run_campaign", fake_run)
+    monkeypatch.setattr(campaign.cli, "run_campaign", fake_run)  # where the command looks it up
     rc = cli.main(["campaign", "--preset", "demo", "--no-store", "--out", str(tmp_path), *argv])
     assert rc == 0
     assert seen["preset"].planning.optimizer == optimizer and seen["preset"].planning.cop_mode == mode
@@ -361,7 +361,7 @@ def test_a_failing_target_is_reported_not_raised(pool_campaign, preset, tmp_path
             raise RuntimeError("simulated worker failure")
         return real(preset_dict, target, index, known_stages, channel)
 
-    monkeypatch.setattr(campaign, "compute_target", flaky)
+    monkeypatch.setattr(campaign.executors, "compute_target", flaky)  # where the executors look it up
     with ResultStore(result.paths["store"]) as store:  # targets 0 and 1 are in it already
         partial = campaign.run_campaign(preset, targets=3, seed=SEED, workers=0, out_dir=tmp_path, store=store)
     assert calls == [2]  # nothing finished was recomputed
@@ -468,7 +468,7 @@ def test_dask_local_cluster_matches_the_local_pool(pool_campaign, preset, tmp_pa
 
 def test_unreachable_scheduler_is_a_clear_error(preset, tmp_path, monkeypatch) -> None:
     pytest.importorskip("distributed")
-    monkeypatch.setattr(campaign, "DASK_CONNECT_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(campaign.executors, "DASK_CONNECT_TIMEOUT_S", 2.0)
     with pytest.raises(campaign.CampaignError, match="scheduler"):
         campaign.run_campaign(preset, targets=1, scheduler="tcp://127.0.0.1:9", out_dir=tmp_path)
 

@@ -95,7 +95,7 @@ CAMPAIGN_PARENT = textwrap.dedent(
     from concurrent.futures import ProcessPoolExecutor
     from cop_app.evaluation import campaign
     ctx = multiprocessing.get_context("spawn")
-    ex = ProcessPoolExecutor(2, mp_context=ctx, initializer=campaign._init_worker, initargs=(ctx.Queue(),))
+    ex = ProcessPoolExecutor(2, mp_context=ctx, initializer=campaign.init_worker, initargs=(ctx.Queue(),))
     # both workers past their initializer (it runs before a worker's first task; the import of the
     # numerics before it can take many seconds on a loaded machine)
     list(ex.map(time.sleep, [1.0] * 4))

@@ -1,65 +1,55 @@
-r"""The paper's findings F1-F5 measured on a campaign, and the campaign's HTML report (paper Sec. IV).
+r"""The campaign's self-contained HTML report (paper Sec. IV): setup, findings F1-F5 with their rules and
+intervals, the statistics tables, the per-target table and the figures (Figs. 3-5, the Pareto points).
 
-Statistics pool every flight (EKF run) of every finished target per trajectory kind, as the paper's box
-plots do; NaN (a diverged flight, a failed EKF run) is counted and left out. Medians and quartiles are
-``numpy.median`` / ``numpy.percentile`` (linear interpolation).
-
-**COP: accepted only.** The kind ``cop`` pools the targets whose a_COP the posterior filter accepted
-(:attr:`cop_app.evaluation.campaign.CampaignEntry.cop_accepted`). The rejected a_COP are the kind
-:data:`COP_REJECTED` ("COP (rejected)"), reported beside with their count and drawn as hollow boxes;
-they take no part in the findings.
-
-**Uncertainty.** Every finding is a set of *claims* "measure > threshold". Each measure gets a
-:data:`CONFIDENCE` = 95 % percentile bootstrap interval over targets (``scipy.stats.bootstrap``,
-:data:`N_RESAMPLES` resamples of the targets with replacement, seed :data:`BOOTSTRAP_SEED`; a resampled
-target brings all its flights and EKF runs). A claim **holds** if the interval lies above the threshold,
-**fails** if it lies at or below it, and is **inconclusive** if it contains the threshold (or is
-undefined because some resamples hold no data of a kind, e.g. no accepted COP). A finding is
-*reproduced* if all its claims hold, *not reproduced* if any fails, *not measurable* if a measure has
-no value on the whole campaign, and *inconclusive* otherwise.
-
-Findings (docs/DESIGN.md §8) and their claims:
-
-* **F1** SIS and E2LOG conflict. Claims: the fraction of targets whose SIS run ended with a larger
-  F_E2LOG than INIT's, and the fraction whose E2LOG run ended with a larger U_SIS than INIT's, are
-  each > 1/2. Also reported: the cross comparison and the last value of Fig. 3's mean curves.
-* **F2** median tracking error SIS < COP < E2LOG at every perturbation level. Claims per level:
-  m_COP − m_SIS > 0 and m_E2LOG − m_COP > 0 (m: pooled median, m).
-* **F3** median final relative std E2LOG < COP < SIS < INIT for kf and km. Claims per parameter and
-  adjacent pair (a < b): m_b / m_a − 1 > :data:`F3_REL_TOL` = 5 %: a difference smaller than 5 % of
-  the lower median (kf's std barely depends on the trajectory) does not count as an ordering.
-* **F4** COP lowers both U_SIS and F_E2LOG below INIT. Claim: the fraction of targets whose a_COP was
-  accepted (by at least ``planning.filter_min_improvement`` in both) is > 1/2.
-* **F5** differences between kinds shrink with the perturbation. Claim: s(σ_min) − s(σ_max) > 0 with
-  the relative spread of the four kinds' medians :math:`s(\sigma) = (\max_k m_k - \min_k m_k) /
-  \operatorname{mean}_k m_k` at the smallest and the largest level > 0.
-
-U_SIS is :func:`cop_app.evaluation.campaign.u_sis` (w = (1/2, 1/2, 0), ρ = 1e-4, the target's utopia and nadir);
-the U_SIS history of a run is that function applied to each evaluation's (F_Π, F_Θ, F_E2LOG).
+The findings and statistics it shows are :mod:`cop_app.evaluation.findings`; their names are
+re-exported here for callers that read a campaign through this module.
 """
 
 from __future__ import annotations
 
 import html
 import math
-import warnings
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 import plotly.graph_objects as go
-from scipy import stats as sps
 
-from cop_app import vocabulary
 from cop_app.evaluation import plots
-
-if TYPE_CHECKING:
-    from cop_app.evaluation.campaign import CampaignEntry, CampaignResult
+from cop_app.evaluation.claims import (
+    BOOTSTRAP_SEED,
+    CONFIDENCE,
+    N_RESAMPLES,
+    VERDICT_RULE,
+    Claim,
+    Finding,
+    bootstrap_interval,
+    combine_outcomes,
+    decide,
+)
+from cop_app.evaluation.findings import (
+    CLAIMS,
+    COP_REJECTED,
+    PAPER_KINDS,
+    RULES,
+    convergence_histories,
+    findings,
+    fmt_value,
+    kind_label,
+    kinds_present,
+    levels_of,
+    pareto_points,
+    per_target_rows,
+    pooled_estimation,
+    pooled_tracking,
+    statistics,
+    u_sis_history,
+)
 
 __all__ = [
     "CLAIMS",
     "COP_REJECTED",
+    "RULES",
     "Claim",
     "Finding",
     "bootstrap_interval",
@@ -77,594 +67,10 @@ __all__ = [
     "u_sis_history",
 ]
 
-PAPER_KINDS: tuple[str, ...] = tuple(vocabulary.PAPER_KINDS)
+if TYPE_CHECKING:
+    from cop_app.evaluation.campaign.results import CampaignEntry, CampaignResult
 
-COP_REJECTED = "cop_rejected"
-"""Pseudo-kind of the a_COP the posterior filter rejected (evaluated, reported beside COP)."""
 
-CONFIDENCE = 0.95
-"""Confidence level of the bootstrap intervals."""
-N_RESAMPLES = 2000
-"""Bootstrap resamples of the targets."""
-BOOTSTRAP_SEED = 0
-"""Seed of the bootstrap's resampling (the intervals are reproducible)."""
-F3_REL_TOL = 0.05
-"""F3: relative difference of two medians below which they count as not ordered."""
-
-CLAIMS: dict[str, str] = {
-    "F1": "SIS and E2LOG conflict: optimising one worsens the other",
-    "F2": "median tracking error SIS < COP < E2LOG",
-    "F3": "median estimation std E2LOG < COP < SIS < INIT (kf and km)",
-    "F4": "COP lowers both U_SIS and F_E2LOG below INIT",
-    "F5": "differences between kinds shrink from the smallest to the largest perturbation",
-}
-"""The paper's findings (docs/DESIGN.md §8), as checked."""
-
-RULES: dict[str, str] = {
-    "F1": "both fractions of targets (SIS raised F_E2LOG above INIT; E2LOG raised U_SIS above INIT) > 1/2",
-    "F2": "at every level, median COP − median SIS > 0 and median E2LOG − median COP > 0 (accepted COP only)",
-    "F3": f"for kf and km and each adjacent pair a < b of E2LOG < COP < SIS < INIT, median_b / median_a − 1 > "
-    f"{F3_REL_TOL:g} (accepted COP only)",
-    "F4": "fraction of targets with a_COP accepted by the posterior filter > 1/2",
-    "F5": "s(smallest level) − s(largest level) > 0, s = (max − min)/mean of the INIT, SIS, E2LOG, COP medians",
-}
-"""Verdict rule of each finding; each claim is decided by its bootstrap interval (module docstring)."""
-
-VERDICT_RULE = (
-    f"each claim 'measure > threshold' holds if its {CONFIDENCE:.0%} bootstrap interval over targets lies above "
-    "the threshold, fails if at or below it, inconclusive otherwise; a finding is reproduced if all its claims "
-    "hold, not reproduced if any fails"
-)
-
-
-@dataclass(frozen=True)
-class Claim:
-    """One claim "measure > threshold" of a finding, with its bootstrap interval."""
-
-    name: str
-    estimate: float
-    """The measure on all targets."""
-    low: float
-    high: float
-    """Bounds of the bootstrap interval (NaN: undefined)."""
-    threshold: float
-    outcome: str
-    """``"holds"``, ``"fails"``, ``"inconclusive"`` or ``"not measurable"``."""
-    undefined_fraction: float = 0.0
-    """Fraction of bootstrap resamples in which the measure had no value."""
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def describe(self, fmt: Callable[[float], str] = lambda v: f"{v:.3g}") -> str:
-        if self.outcome == "not measurable":
-            return f"{self.name}: not measurable"
-        ci = (
-            f"[{fmt(self.low)}, {fmt(self.high)}]"
-            if math.isfinite(self.low) and math.isfinite(self.high)
-            else f"undefined ({self.undefined_fraction:.0%} of resamples without data)"
-        )
-        return f"{self.name} = {fmt(self.estimate)}, {CONFIDENCE:.0%} CI {ci} vs {fmt(self.threshold)}: {self.outcome}"
-
-
-@dataclass(frozen=True)
-class Finding:
-    """One of the paper's findings, measured."""
-
-    id: str
-    claim: str
-    reproduced: bool
-    statement: str
-    """One line with the measured numbers."""
-    numbers: dict = field(default_factory=dict)
-    verdict: str = ""
-    """``"reproduced"``, ``"not reproduced"``, ``"inconclusive"`` or ``"not measurable"``."""
-    rule: str = ""
-    """The verdict rule (:data:`RULES`)."""
-    claims: tuple[Claim, ...] = ()
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["claims"] = [c.to_dict() for c in self.claims]
-        return d
-
-
-def kind_label(kind: str) -> str:
-    """Display label of a kind, with "COP (rejected)" for :data:`COP_REJECTED`."""
-    return "COP (rejected)" if kind == COP_REJECTED else plots.kind_label(kind)
-
-
-# --------------------------------------------------------------------------------------------------
-# pooled data
-# --------------------------------------------------------------------------------------------------
-def _source(e: CampaignEntry, kind: str) -> str | None:
-    """The evaluated kind of ``e`` that contributes to ``kind`` (None: this target contributes nothing)."""
-    if kind == "cop":
-        return "cop" if "cop" in e.evaluations and e.cop_accepted else None
-    if kind == COP_REJECTED:
-        return "cop" if "cop" in e.evaluations and not e.cop_accepted else None
-    return kind if kind in e.evaluations else None
-
-
-def _kinds(entries: Sequence[CampaignEntry]) -> list[str]:
-    kinds = plots.sort_kinds([k for e in entries for k in e.evaluations])
-    if any(_source(e, COP_REJECTED) for e in entries):
-        kinds.insert(kinds.index("cop") + 1, COP_REJECTED)
-    return kinds
-
-
-def _levels(entries: Sequence[CampaignEntry]) -> list[float]:
-    return sorted({lv for e in entries for lv in e.levels})
-
-
-def _target_tracking(e: CampaignEntry, kind: str, level: float) -> np.ndarray | None:
-    src = _source(e, kind)
-    return None if src is None else e.tracking_errors(src, level)
-
-
-def _target_estimation(e: CampaignEntry, kind: str) -> np.ndarray | None:
-    src = _source(e, kind)
-    return None if src is None else e.estimation_std(src)
-
-
-def pooled_tracking(entries: Sequence[CampaignEntry], kind: str, level: float) -> np.ndarray:
-    """All flights' errors [m] of ``kind`` at ``level`` over the targets (NaN: diverged); ``"cop"``:
-    accepted a_COP only, :data:`COP_REJECTED`: the rejected ones."""
-    parts = [x for e in entries if (x := _target_tracking(e, kind, level)) is not None]
-    return np.concatenate(parts) if parts else np.zeros(0)
-
-
-def pooled_estimation(entries: Sequence[CampaignEntry], kind: str) -> np.ndarray:
-    """(runs over targets, 2) final relative std of (kf, km) of ``kind`` (NaN rows: failed runs);
-    ``"cop"``: accepted a_COP only, :data:`COP_REJECTED`: the rejected ones."""
-    parts = [x for e in entries if (x := _target_estimation(e, kind)) is not None]
-    return np.concatenate(parts) if parts else np.zeros((0, 2))
-
-
-def _quartiles(x) -> dict:
-    x = np.asarray(x, float).ravel()
-    ok = x[np.isfinite(x)]
-    if ok.size == 0:
-        return {"median": math.nan, "q25": math.nan, "q75": math.nan, "iqr": math.nan, "n": 0, "nan": int(x.size)}
-    q25, med, q75 = np.percentile(ok, [25, 50, 75])
-    return {
-        "median": float(med),
-        "q25": float(q25),
-        "q75": float(q75),
-        "iqr": float(q75 - q25),
-        "n": int(ok.size),
-        "nan": int(x.size - ok.size),
-    }
-
-
-def statistics(entries: Sequence[CampaignEntry]) -> dict:
-    """Pooled statistics: ``tracking[kind][level]`` and ``estimation[kind]["kf"|"km"]``, each with
-    median, q25, q75, iqr, n (finite values) and nan (diverged / failed); ``targets[kind]``: how many
-    targets contribute (``cop``: accepted a_COP, :data:`COP_REJECTED`: rejected)."""
-    kinds, levels = _kinds(entries), _levels(entries)
-    return {
-        "kinds": kinds,
-        "levels": levels,
-        "targets": {k: sum(_source(e, k) is not None for e in entries) for k in kinds},
-        "tracking": {k: {f"{lv:g}": _quartiles(pooled_tracking(entries, k, lv)) for lv in levels} for k in kinds},
-        "estimation": {
-            k: {p: _quartiles(pooled_estimation(entries, k)[:, j]) for j, p in enumerate(("kf", "km"))} for k in kinds
-        },
-    }
-
-
-def u_sis_history(entry: CampaignEntry, stage: str) -> np.ndarray:
-    """(n_evals,) U_SIS of each evaluation of ``stage``'s run (its F history), with the target's F^O, F^N."""
-    h = entry.stages[stage].result.history
-    F = np.column_stack([np.asarray(h[k], float) for k in ("F_Pi", "F_Theta", "F_E2LOG")])
-    with np.errstate(invalid="ignore"):
-        return np.array([entry.u_sis(row) if np.all(np.isfinite(row)) else math.nan for row in F])
-
-
-def convergence_histories(entries: Sequence[CampaignEntry]) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Input of :func:`cop_app.evaluation.plots.convergence_figure` (paper Fig. 3): for the SIS, E2LOG and COP runs,
-    per target ``{"sis": U_SIS history, "e2log": F_E2LOG history}`` (COP runs also ``"cop"``: U_COP)."""
-    out: dict[str, list[dict[str, np.ndarray]]] = {"sis": [], "e2log": [], "cop": []}
-    for e in entries:
-        for kind in out:
-            if kind not in e.stages:
-                continue
-            h = e.stages[kind].result.history
-            run = {"sis": u_sis_history(e, kind), "e2log": np.asarray(h["F_E2LOG"], float)}
-            if kind == "cop":
-                run["cop"] = np.asarray(h["U"], float)
-            out[kind].append(run)
-    return out
-
-
-def pareto_points(entries: Sequence[CampaignEntry]) -> list[dict]:
-    """Every stage of every target in normalised objectives :math:`(F - F^O) / |F^N - F^O|`
-    (utopia at 0, nadir at 1), for :func:`cop_app.evaluation.plots.pareto_figure`; a rejected a_COP is the kind
-    "COP (rejected)"."""
-    from cop_app.planning import tchebycheff as tch
-
-    pts = []
-    for e in entries:
-        span = tch.objective_ranges(e.utopia, e.nadir)
-        for kind in plots.sort_kinds(list(e.stages)):
-            F = (np.asarray(e.stages[kind].F, float) - e.utopia) / span
-            shown = kind_label(COP_REJECTED) if kind == "cop" and not e.cop_accepted else kind
-            pts.append({"label": f"target {e.index} {kind_label(kind)}", "kind": shown, "F": F})
-    return pts
-
-
-# --------------------------------------------------------------------------------------------------
-# bootstrap and verdicts
-# --------------------------------------------------------------------------------------------------
-def bootstrap_interval(
-    n: int,
-    statistic: Callable[[np.ndarray], float],
-    *,
-    confidence: float = CONFIDENCE,
-    n_resamples: int = N_RESAMPLES,
-    seed: int = BOOTSTRAP_SEED,
-) -> tuple[float, float, float]:
-    """Percentile bootstrap interval of ``statistic(indices)`` over ``n`` units (targets).
-
-    ``statistic`` receives an integer array of ``n`` unit indices drawn with replacement and returns
-    a float (NaN where undefined, e.g. a resample without any accepted a_COP). Returns ``(low, high,
-    undefined_fraction)`` (``scipy.stats.bootstrap``, ``method="percentile"``). Resamples where the
-    statistic is undefined are left out of the percentiles as long as they are at most (1 −
-    confidence)/2 of all (2.5 %: however they would have fallen, they could move a bound by at most
-    that tail); beyond that, or for ``n < 2``, the bounds are NaN.
-    """
-    if n < 2:
-        return math.nan, math.nan, 1.0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a degenerate distribution (all resamples equal) is fine here
-        res = sps.bootstrap(
-            (np.arange(n),),
-            lambda idx: float(statistic(np.asarray(idx, dtype=int))),
-            vectorized=False,
-            method="percentile",
-            confidence_level=confidence,
-            n_resamples=n_resamples,
-            random_state=seed,
-        )
-    dist = np.asarray(res.bootstrap_distribution, float)
-    undefined = float(np.mean(~np.isfinite(dist))) if dist.size else 1.0
-    if undefined == 0:
-        return float(res.confidence_interval.low), float(res.confidence_interval.high), 0.0
-    alpha = 1.0 - confidence
-    if undefined > alpha / 2:
-        return math.nan, math.nan, undefined
-    low, high = np.percentile(dist[np.isfinite(dist)], [100 * alpha / 2, 100 * (1 - alpha / 2)])
-    return float(low), float(high), undefined
-
-
-def decide(estimate: float, low: float, high: float, threshold: float) -> str:
-    """Outcome of the claim "measure > threshold" from its estimate and interval (module docstring)."""
-    if not math.isfinite(estimate):
-        return "not measurable"
-    if not (math.isfinite(low) and math.isfinite(high)):
-        return "inconclusive"
-    if low > threshold:
-        return "holds"
-    if high <= threshold:
-        return "fails"
-    return "inconclusive"
-
-
-def combine_outcomes(outcomes: Sequence[str]) -> str:
-    """Verdict of a finding from its claims' outcomes: any fails -> not reproduced; else any not
-    measurable -> not measurable; else any inconclusive -> inconclusive; else reproduced."""
-    if not outcomes:
-        return "not measurable"
-    if "fails" in outcomes:
-        return "not reproduced"
-    if "not measurable" in outcomes:
-        return "not measurable"
-    if "inconclusive" in outcomes:
-        return "inconclusive"
-    return "reproduced"
-
-
-def _claim(name: str, n: int, statistic: Callable[[np.ndarray], float], threshold: float) -> Claim:
-    estimate = float(statistic(np.arange(n))) if n else math.nan
-    low, high, undefined = bootstrap_interval(n, statistic) if math.isfinite(estimate) else (math.nan, math.nan, 1.0)
-    return Claim(name, estimate, low, high, float(threshold), decide(estimate, low, high, threshold), undefined)
-
-
-def _median_of(parts: Sequence[np.ndarray | None], idx: np.ndarray) -> float:
-    """Median of the finite values of the parts picked by idx (None parts contribute nothing)."""
-    chosen = [parts[i] for i in idx if parts[i] is not None]
-    if not chosen:
-        return math.nan
-    x = np.concatenate([np.asarray(c, float).ravel() for c in chosen])
-    x = x[np.isfinite(x)]
-    return float(np.median(x)) if x.size else math.nan
-
-
-# --------------------------------------------------------------------------------------------------
-# findings
-# --------------------------------------------------------------------------------------------------
-def _fmt(x: float, unit: str = "", scale: float = 1.0, digits: int = 3) -> str:
-    return "n/a" if not math.isfinite(x) else f"{x * scale:.{digits}g}{unit}"
-
-
-def _last(x: np.ndarray) -> float:
-    return float(x[-1]) if x.size else math.nan
-
-
-def _finding(fid: str, statement: str, numbers: dict, claims: Sequence[Claim]) -> Finding:
-    verdict = combine_outcomes([c.outcome for c in claims])
-    return Finding(
-        fid,
-        CLAIMS[fid],
-        verdict == "reproduced",
-        statement,
-        numbers,
-        verdict=verdict,
-        rule=RULES[fid],
-        claims=tuple(claims),
-    )
-
-
-def _f1(entries) -> Finding:
-    n = len(entries)
-    usable = [e for e in entries if all(k in e.stages for k in ("init", "sis", "e2log"))]
-    m = len(usable)
-    F = {k: np.array([e.stages[k].F for e in usable]).reshape(-1, 3) for k in ("init", "sis", "e2log")}
-    U = {k: np.array([e.u_sis(f) for e, f in zip(usable, F[k], strict=True)]) for k in F}
-    a = F["sis"][:, 2] > F["init"][:, 2]
-    b = U["e2log"] > U["init"]
-    cross_e2log = int(np.sum(F["sis"][:, 2] > F["e2log"][:, 2]))
-    cross_usis = int(np.sum(U["e2log"] > U["sis"]))
-    hist = convergence_histories(usable)
-    end_sis_run = plots.convergence_statistics(hist["sis"], "e2log")[0]
-    end_e2log_run = plots.convergence_statistics(hist["e2log"], "sis")[0]
-    claims = [
-        _claim("fraction SIS raised F_E2LOG", m, lambda i: float(np.mean(a[i])), 0.5),
-        _claim("fraction E2LOG raised U_SIS", m, lambda i: float(np.mean(b[i])), 0.5),
-    ]
-    statement = (
-        f"SIS run raised F_E2LOG above INIT for {int(a.sum())}/{m} targets, E2LOG run raised U_SIS above "
-        f"INIT for {int(b.sum())}/{m}; F_E2LOG(SIS) > F_E2LOG(E2LOG) for {cross_e2log}/{m}, "
-        f"U_SIS(E2LOG) > U_SIS(SIS) for {cross_usis}/{m}; Fig. 3 last mean: λ_min(0)/λ_min = "
-        f"{_fmt(_last(end_sis_run))} in SIS runs, U_SIS/U_SIS(0) = {_fmt(_last(end_e2log_run))} in E2LOG runs; "
-        + "; ".join(c.describe() for c in claims)
-    )
-    if m < n:
-        statement += f" ({n - m} targets without all stages left out)"
-    numbers = {
-        "targets": m,
-        "sis_raises_e2log": int(a.sum()),
-        "e2log_raises_u_sis": int(b.sum()),
-        "e2log_worse_at_sis_than_at_e2log": cross_e2log,
-        "u_sis_worse_at_e2log_than_at_sis": cross_usis,
-        "fig3_last_inverse_e2log_in_sis_runs": _last(end_sis_run),
-        "fig3_last_u_sis_in_e2log_runs": _last(end_e2log_run),
-    }
-    return _finding("F1", statement, numbers, claims)
-
-
-def _left_out(bad: dict[str, int], total: dict[str, int]) -> str:
-    """``"SIS 34/200, COP 2/200"`` for the kinds with NaN values (diverged flights, failed EKF runs)."""
-    return ", ".join(f"{kind_label(k)} {bad[k]}/{total[k]}" for k in (*PAPER_KINDS, COP_REJECTED) if bad.get(k))
-
-
-def _cop_counts(stats) -> str:
-    t = stats.get("targets", {})
-    return f"COP accepted for {t.get('cop', 0)} targets, rejected for {t.get(COP_REJECTED, 0)}"
-
-
-def _f2(entries, stats) -> Finding:
-    n = len(entries)
-    mm = lambda v: _fmt(v, " mm", 1e3)  # noqa: E731
-    parts, claims, numbers = [], [], {}
-    for lv in stats["levels"]:
-        key = f"{lv:g}"
-        per = {k: [_target_tracking(e, k, lv) for e in entries] for k in ("sis", "cop", "e2log", "init", COP_REJECTED)}
-        med = {k: stats["tracking"].get(k, {}).get(key, {"median": math.nan})["median"] for k in per}
-        numbers[key] = med
-        c1 = _claim(
-            f"±{lv * 100:g} % COP − SIS", n, lambda i, p=per: _median_of(p["cop"], i) - _median_of(p["sis"], i), 0.0
-        )
-        c2 = _claim(
-            f"±{lv * 100:g} % E2LOG − COP",
-            n,
-            lambda i, p=per: _median_of(p["e2log"], i) - _median_of(p["cop"], i),
-            0.0,
-        )
-        claims += [c1, c2]
-        parts.append(
-            f"±{lv * 100:g} %: SIS {mm(med['sis'])}, COP {mm(med['cop'])}, E2LOG {mm(med['e2log'])} "
-            f"(INIT {mm(med['init'])}, COP rejected {mm(med[COP_REJECTED])}); "
-            + "; ".join(c.describe(mm) for c in (c1, c2))
-        )
-    statement = ("; ".join(parts) or "no tracking data") + f"; {_cop_counts(stats)}"
-    kinds = (*PAPER_KINDS, COP_REJECTED)
-    left_out = _left_out(
-        {k: sum(v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in kinds},
-        {k: sum(v["n"] + v["nan"] for v in stats["tracking"].get(k, {}).values()) for k in kinds},
-    )
-    if left_out:
-        statement += f"; diverged flights left out: {left_out}"
-    return _finding("F2", statement, numbers, claims)
-
-
-def _f3(entries, stats) -> Finding:
-    n = len(entries)
-    order = ("e2log", "cop", "sis", "init")
-    parts, claims, numbers = [], [], {}
-    for j, p in enumerate(("kf", "km")):
-        per = {}
-        for k in (*order, COP_REJECTED):
-            per[k] = [None if (x := _target_estimation(e, k)) is None else x[:, j] for e in entries]
-        med = {k: stats["estimation"].get(k, {}).get(p, {"median": math.nan})["median"] for k in per}
-        numbers[p] = med
-        pair_claims = []
-        for a, b in zip(order, order[1:], strict=False):
-            pair_claims.append(
-                _claim(
-                    f"{p} {kind_label(b)}/{kind_label(a)} − 1",
-                    n,
-                    lambda i, pa=per[a], pb=per[b]: _median_of(pb, i) / _median_of(pa, i) - 1.0,
-                    F3_REL_TOL,
-                )
-            )
-        claims += pair_claims
-        parts.append(
-            f"{p}: E2LOG {_fmt(med['e2log'])}, COP {_fmt(med['cop'])}, SIS {_fmt(med['sis'])}, "
-            f"INIT {_fmt(med['init'])} (COP rejected {_fmt(med[COP_REJECTED])}); "
-            + "; ".join(c.describe() for c in pair_claims)
-        )
-    statement = "; ".join(parts) + f"; {_cop_counts(stats)}"
-    est = stats["estimation"]
-    kinds = [k for k in (*PAPER_KINDS, COP_REJECTED) if k in est]
-    left_out = _left_out(
-        {k: est[k]["kf"]["nan"] for k in kinds}, {k: est[k]["kf"]["n"] + est[k]["kf"]["nan"] for k in kinds}
-    )
-    if left_out:
-        statement += f"; diverged EKF runs left out: {left_out}"
-    return _finding("F3", statement, numbers, claims)
-
-
-def _f4(entries) -> Finding:
-    usable = [e for e in entries if "cop" in e.stages and "init" in e.stages]
-    m = len(usable)
-    acc = np.array([bool(e.cop_accepted) for e in usable], bool)
-    lower_u = sum(e.u_sis(e.stages["cop"].F) < e.u_sis(e.stages["init"].F) for e in usable)
-    lower_e = sum(float(e.stages["cop"].F[2]) < float(e.stages["init"].F[2]) for e in usable)
-    ok = sum(e.stages["cop"].result.ok for e in usable)
-    rel = [_relative_changes(e) for e in usable]
-    du = np.array([r[0] for r, a in zip(rel, acc, strict=True) if a])
-    de = np.array([r[1] for r, a in zip(rel, acc, strict=True) if a])
-    dist = np.array([e.distance.get("cop", {}).get("scaled", math.nan) for e in usable], float)
-    claim = _claim("fraction accepted", m, lambda i: float(np.mean(acc[i])), 0.5)
-    statement = (
-        f"a_COP accepted by the posterior filter for {int(acc.sum())}/{m} targets "
-        f"({_fmt(acc.mean() * 100 if m else math.nan, ' %')}); U_SIS(COP) < U_SIS(INIT) for {lower_u}/{m}, "
-        f"F_E2LOG(COP) < F_E2LOG(INIT) for {lower_e}/{m} (returned points, any margin), COP run feasible for "
-        f"{ok}/{m}; accepted: median change U_SIS {_fmt(_nanmedian(du) * 100, ' %')}, F_E2LOG "
-        f"{_fmt(_nanmedian(de) * 100, ' %')} of |INIT|; median scaled distance ‖x_COP − x_INIT‖ "
-        f"{_fmt(_nanmedian(dist))}; {claim.describe()}"
-    )
-    if m < len(entries):
-        statement += f" ({len(entries) - m} targets without a COP stage, e.g. an infeasible INIT, left out)"
-    numbers = {
-        "targets": m,
-        "accepted": int(acc.sum()),
-        "u_sis_lower": int(lower_u),
-        "e2log_lower": int(lower_e),
-        "cop_feasible": int(ok),
-        "fraction_accepted": float(acc.mean()) if m else math.nan,
-        "median_u_sis_change_accepted": _nanmedian(du),
-        "median_e2log_change_accepted": _nanmedian(de),
-        "median_scaled_distance": _nanmedian(dist),
-    }
-    return _finding("F4", statement, numbers, [claim])
-
-
-def _nanmedian(x) -> float:
-    x = np.asarray(x, float).ravel()
-    x = x[np.isfinite(x)]
-    return float(np.median(x)) if x.size else math.nan
-
-
-def _relative_changes(e: CampaignEntry, kind: str = "cop") -> tuple[float, float]:
-    """(ΔU_SIS / U_SIS(INIT), ΔF_E2LOG / |F_E2LOG(INIT)|) of ``kind``'s point against INIT (negative: better)."""
-    if kind not in e.stages or "init" not in e.stages:
-        return math.nan, math.nan
-    F0, F = np.asarray(e.stages["init"].F, float), np.asarray(e.stages[kind].F, float)
-    u0, u = e.u_sis(F0), e.u_sis(F)
-    du = (u - u0) / abs(u0) if u0 else math.nan
-    de = (F[2] - F0[2]) / abs(F0[2]) if F0[2] else math.nan
-    return float(du), float(de)
-
-
-def _spread_of(meds: Sequence[float]) -> float:
-    if not all(math.isfinite(v) for v in meds):
-        return math.nan
-    return float((max(meds) - min(meds)) / np.mean(meds))
-
-
-def _f5(entries, stats) -> Finding:
-    levels = [lv for lv in stats["levels"] if lv > 0]
-    if len(levels) < 2:
-        return Finding(
-            "F5",
-            CLAIMS["F5"],
-            False,
-            f"needs two perturbation levels > 0, evaluated: {levels}",
-            {},
-            verdict="not measurable",
-            rule=RULES["F5"],
-        )
-    n = len(entries)
-    lo, hi = levels[0], levels[-1]
-    per = {lv: {k: [_target_tracking(e, k, lv) for e in entries] for k in PAPER_KINDS} for lv in (lo, hi)}
-
-    def spread(lv, idx):
-        return _spread_of([_median_of(per[lv][k], idx) for k in PAPER_KINDS])
-
-    s_lo, s_hi = spread(lo, np.arange(n)), spread(hi, np.arange(n))
-    claim = _claim("s(lo) − s(hi)", n, lambda i: spread(lo, i) - spread(hi, i), 0.0)
-    statement = (
-        f"relative spread (max − min)/mean of the INIT, SIS, E2LOG, COP (accepted) median errors: {_fmt(s_lo)} at "
-        f"±{lo * 100:g} %, {_fmt(s_hi)} at ±{hi * 100:g} %; {claim.describe()}"
-    )
-    return _finding("F5", statement, {f"{lo:g}": s_lo, f"{hi:g}": s_hi}, [claim])
-
-
-def findings(entries: Sequence[CampaignEntry]) -> list[Finding]:
-    """F1-F5 (module docstring) measured on the finished targets; never raises on missing data
-    (a finding that cannot be measured is "not measurable" and says why)."""
-    entries = list(entries)
-    if not entries:
-        return [
-            Finding(k, c, False, "no finished targets", verdict="not measurable", rule=RULES[k])
-            for k, c in CLAIMS.items()
-        ]
-    stats = statistics(entries)
-    return [_f1(entries), _f2(entries, stats), _f3(entries, stats), _f4(entries), _f5(entries, stats)]
-
-
-def per_target_rows(entries: Sequence[CampaignEntry]) -> list[dict]:
-    """One row per target: INIT seed, COP verdict and message, COP's change against INIT, its distance
-    from a_INIT (:func:`cop_app.evaluation.campaign.distance_from_init`), the F1 indicators, and per paper kind
-    (COP whether accepted or not) the median tracking error per level and the median final relative std."""
-    rows = []
-    for e in entries:
-        du, de = _relative_changes(e)
-        dist = e.distance.get("cop", {})
-        sis_e = e.u_sis(e.stages["init"].F) if "init" in e.stages else math.nan
-        row = {
-            "index": e.index,
-            "target": [float(v) for v in e.target[:3]],
-            "init_seed": e.init_seed,
-            "cop_accepted": bool(e.cop_accepted),
-            "cop_status": e.stages["cop"].result.status if "cop" in e.stages else None,
-            "cop_message": e.stages["cop"].result.message if "cop" in e.stages else "",
-            "cop_u_sis_change": du,
-            "cop_e2log_change": de,
-            "cop_scaled_distance": float(dist.get("scaled", math.nan)),
-            "cop_iterate": dist.get("iterate"),
-            "cop_evaluations": dist.get("evaluations"),
-            "u_sis_init": sis_e,
-            "sis_raised_e2log": bool("sis" in e.stages and e.stages["sis"].F[2] > e.stages["init"].F[2]),
-            "e2log_raised_u_sis": bool("e2log" in e.stages and e.u_sis(e.stages["e2log"].F) > sis_e),
-            "tracking_median_m": {
-                k: {f"{lv:g}": _nanmedian(e.tracking_errors(k, lv)) for lv in e.levels}
-                for k in PAPER_KINDS
-                if k in e.evaluations
-            },
-            "estimation_median_rel_std": {
-                k: [_nanmedian(e.estimation_std(k)[:, j]) for j in range(2)] for k in PAPER_KINDS if k in e.evaluations
-            },
-        }
-        rows.append(row)
-    return rows
-
-
-# --------------------------------------------------------------------------------------------------
-# HTML
-# --------------------------------------------------------------------------------------------------
 def _table(header: Sequence[str], rows: Sequence[Sequence], cls: str = "") -> str:
     esc = lambda v: html.escape(str(v))  # noqa: E731
     head = "".join(f"<th>{esc(h)}</th>" for h in header)
@@ -736,10 +142,10 @@ def _stat_tables(stats: dict) -> str:
                     kind_label(k),
                     stats["targets"].get(k, 0),
                     f"±{lv * 100:g} %",
-                    _fmt(q["median"], "", 1e3, 4),
-                    _fmt(q["q25"], "", 1e3, 4),
-                    _fmt(q["q75"], "", 1e3, 4),
-                    _fmt(q["iqr"], "", 1e3, 3),
+                    fmt_value(q["median"], "", 1e3, 4),
+                    fmt_value(q["q25"], "", 1e3, 4),
+                    fmt_value(q["q75"], "", 1e3, 4),
+                    fmt_value(q["iqr"], "", 1e3, 3),
                     q["n"],
                     q["nan"],
                 )
@@ -754,10 +160,10 @@ def _stat_tables(stats: dict) -> str:
             (
                 kind_label(k),
                 stats["targets"].get(k, 0),
-                _fmt(e["kf"]["median"]),
-                _fmt(e["kf"]["iqr"]),
-                _fmt(e["km"]["median"]),
-                _fmt(e["km"]["iqr"]),
+                fmt_value(e["kf"]["median"]),
+                fmt_value(e["kf"]["iqr"]),
+                fmt_value(e["km"]["median"]),
+                fmt_value(e["km"]["iqr"]),
                 e["kf"]["n"],
                 e["kf"]["nan"],
             )
@@ -782,20 +188,20 @@ def _pct(x: float) -> str:
 
 def _target_table(result: CampaignResult) -> str:
     entries = result.entries
-    levels = _levels(entries)
+    levels = levels_of(entries)
     per = {r["index"]: r for r in per_target_rows(entries)}
     rows = []
     for e in entries:
         r = per[e.index]
         st = e.stages
-        u = [_fmt(e.u_sis(st[k].F), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
-        f2 = [_fmt(float(st[k].F[2]), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+        u = [fmt_value(e.u_sis(st[k].F), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+        f2 = [fmt_value(float(st[k].F[2]), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
         tr = [
-            _fmt(r["tracking_median_m"].get(k, {}).get(f"{lv:g}", math.nan), "", 1e3, 3)
+            fmt_value(r["tracking_median_m"].get(k, {}).get(f"{lv:g}", math.nan), "", 1e3, 3)
             for lv in levels
             for k in PAPER_KINDS
         ]
-        km = [_fmt(r["estimation_median_rel_std"].get(k, [math.nan, math.nan])[1]) for k in PAPER_KINDS]
+        km = [fmt_value(r["estimation_median_rel_std"].get(k, [math.nan, math.nan])[1]) for k in PAPER_KINDS]
         statuses = " ".join(f"{k}: {s.result.status}" for k, s in st.items() if not s.result.ok)
         rows.append(
             (
@@ -808,7 +214,7 @@ def _target_table(result: CampaignResult) -> str:
                 "yes" if e.cop_accepted else "no",
                 _pct(r["cop_u_sis_change"]),
                 _pct(r["cop_e2log_change"]),
-                _fmt(r["cop_scaled_distance"], "", 1.0, 3),
+                fmt_value(r["cop_scaled_distance"], "", 1.0, 3),
                 f"{r['cop_iterate']}/{r['cop_evaluations']}" if r["cop_iterate"] is not None else "–",
                 "yes" if r["sis_raised_e2log"] else "no",
                 "yes" if r["e2log_raised_u_sis"] else "no",
@@ -855,7 +261,7 @@ REJECTED_STYLE = {"marker": {"color": "#98df8a", "symbol": "x", "size": 4}, "fil
 
 
 def _figures(entries: Sequence[CampaignEntry]) -> list[tuple[str, go.Figure]]:
-    kinds, levels = _kinds(entries), _levels(entries)
+    kinds, levels = kinds_present(entries), levels_of(entries)
     name = lambda k: kind_label(k) if k == COP_REJECTED else k  # noqa: E731  (plots label the known kinds)
     errors = {}
     for k in kinds:

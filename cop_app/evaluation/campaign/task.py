@@ -1,0 +1,128 @@
+"""The task of one campaign target (runs in a worker): plan, evaluate, return a plain payload."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+
+import numpy as np
+
+from cop_app.config import preset_from_dict
+from cop_app.evaluation import monte_carlo as evaluation
+from cop_app.evaluation.campaign.targets import EVALUATED_KINDS, distance_from_init, evaluation_key
+from cop_app.planning import pipeline
+
+log = logging.getLogger(__name__)
+
+
+PROGRESS_INTERVAL_S = 0.25
+"""Shortest interval between two progress messages of one task (stage ends are always sent)."""
+
+
+_WORKER_CHANNEL = None
+"""Progress queue of a local pool worker, set by :func:`init_worker`."""
+
+
+def init_worker(channel) -> None:
+    global _WORKER_CHANNEL
+    from cop_app.lifetime import die_with_parent
+
+    die_with_parent()  # no worker outlives a killed campaign
+    _WORKER_CHANNEL = channel
+
+
+class _KnownStages:
+    """The three store methods :func:`pipeline.plan` uses, answering stages handed to the task."""
+
+    def __init__(self, stages: Mapping[str, dict]):
+        self.stages = dict(stages)
+
+    def put_problem(self, key, preset) -> None:
+        pass
+
+    def get_stage(self, key, name):
+        return self.stages.get(name)
+
+    def put_stage(self, key, name, payload) -> None:
+        self.stages[name] = payload
+
+
+def compute_target(
+    preset_dict: dict,
+    target,
+    index: int = 0,
+    known_stages: Mapping[str, dict] | None = None,
+    channel=None,
+) -> dict:
+    """Plan and evaluate one target; top level and picklable, for any executor's worker.
+
+    Args:
+        preset_dict: ``Preset.to_dict()`` of the campaign preset.
+        target: (4,) x, y, z [m], yaw [rad].
+        index: the target's index (only echoed in progress messages).
+        known_stages: stage payloads already stored for this problem; they are not re-optimised.
+        channel: an object with ``put(message)`` for progress messages
+            ``("stage", index, stage, evaluation, cost)`` / ``("phase", index, text)``; default: the
+            local pool's queue, if any.
+
+    Returns:
+        A plain payload (dicts, lists, floats, arrays): ``problem_key``, ``problem`` (preset dict),
+        ``target``, ``stages`` (stage payloads), ``from_store``, ``utopia``, ``nadir``, ``payoff``,
+        ``cop_accepted``, ``u_sis`` (per stage), ``evaluations`` (kind -> summary payload),
+        ``evaluation_key`` and the wall times ``plan_wall_time_s``, ``eval_wall_time_s``,
+        ``wall_time_s``.
+    """
+    t0 = time.perf_counter()
+    channel = channel if channel is not None else _WORKER_CHANNEL
+    preset = preset_from_dict(preset_dict)
+    last = [0.0]
+
+    def send(message) -> None:
+        if channel is None:
+            return
+        try:
+            channel.put(message)
+        except Exception as exc:  # progress must never break the computation
+            log.debug("progress message lost: %s", exc)
+
+    def progress(stage: str, evaluation_no: int, cost: float) -> None:
+        now = time.monotonic()
+        if evaluation_no < 0 or now - last[0] >= PROGRESS_INTERVAL_S:
+            last[0] = now
+            send(("stage", int(index), stage, int(evaluation_no), float(cost)))
+
+    store = _KnownStages(known_stages) if known_stages else None
+    plan = pipeline.plan(preset, target=target, store=store, progress=progress)
+    t_plan = time.perf_counter() - t0
+    send(("phase", int(index), "evaluation"))
+    t1 = time.perf_counter()
+    evaluations = {}
+    for kind in EVALUATED_KINDS:
+        stage = plan.stages.get(kind)
+        if stage is None or not np.all(np.isfinite(stage.z)):
+            continue
+        evaluations[kind] = evaluation.summary(plan.preset, stage.z, plan.target)
+    t_eval = time.perf_counter() - t1
+    from cop_app.core.flight import get_flight
+
+    distance = distance_from_init(get_flight(plan.preset), plan.stages)
+    return {
+        "problem_key": plan.problem_key,
+        "problem": plan.preset.to_dict(),
+        "target": np.asarray(plan.target, float),
+        "stages": {name: st.to_payload() for name, st in plan.stages.items()},
+        "from_store": list(plan.from_store),
+        "utopia": np.asarray(plan.utopia, float),
+        "nadir": np.asarray(plan.nadir, float),
+        "payoff": np.asarray(plan.payoff, float),
+        "cop_accepted": bool(plan.cop_accepted),
+        "u_sis": {name: float(plan.u_sis(st.F)) for name, st in plan.stages.items()},
+        "evaluations": evaluations,
+        "evaluation_key": evaluation_key(preset),
+        "init_seed": int(plan.preset.planning.seed),
+        "distance": distance,
+        "plan_wall_time_s": float(t_plan),
+        "eval_wall_time_s": float(t_eval),
+        "wall_time_s": float(time.perf_counter() - t0),
+    }
