@@ -21,10 +21,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2
 
+from cop_app.benchmark.estimation import benchmark_estimation
 from cop_app.config import ControllerGains, EstimationOptions, MetricOptions, VehicleParams
 from cop_app.core.controller import controller_function
 from cop_app.core.model import dynamics_function, hover_input, hover_state, specific_force_body
 from cop_app.estimation import estimator as est
+from cop_app.estimation.functions import ekf_functions
 
 VEHICLE = VehicleParams()
 METRICS = MetricOptions()
@@ -148,7 +150,7 @@ def test_rate_subsampling_and_invalid_rate():
 @pytest.mark.parametrize("substeps", [1, 2])
 def test_step_matches_numpy_rk4_and_jacobians_match_finite_differences(substeps):
     dt = 0.01
-    step, _, _ = est._functions(VEHICLE, dt, substeps, tuple(P_TRUE), False)
+    step, _, _ = ekf_functions(VEHICLE, dt, substeps, tuple(P_TRUE), False)
     rng = np.random.default_rng(4)
     q = rng.normal(size=4)
     xa = np.concatenate([rng.normal(size=6), q / np.linalg.norm(q), rng.normal(size=3), [1.1, 0.9]])
@@ -316,7 +318,7 @@ def test_failures_are_statuses_not_exceptions(exciting5):
 
 def test_speed_ten_runs_twenty_seconds(exciting20):
     """Target: 10 runs x 20 s at 100 Hz in <= 2 s on this machine (bound loosened for shared cores)."""
-    seconds = est.benchmark_estimation(*exciting20, VEHICLE, METRICS, OPTIONS, repeats=1)
+    seconds = benchmark_estimation(*exciting20, VEHICLE, METRICS, OPTIONS, repeats=1)
     assert seconds < 5.0
     res = est.evaluate_estimation(*exciting20, VEHICLE, METRICS, OPTIONS)
     assert res.status == "ok" and res.history.x_hat.shape == (10, 2001, 15)

@@ -215,10 +215,10 @@ def test_truncated_ekf_library_is_rebuilt_not_loaded(tmp_path, monkeypatch):
     """A truncated compiled EKF in the cache used to kill the process with SIGBUS."""
     script = (
         "import numpy as np\n"
-        "from cop_app.estimation import estimator\n"
+        "from cop_app.estimation.functions import ekf_functions\n"
         "from cop_app.config import load_preset\n"
         "p = load_preset('demo')\n"
-        "print(estimator._functions(p.vehicle, p.integrator.dt_s, 1, (p.vehicle.kf, p.vehicle.km), True)[2])\n"
+        "print(ekf_functions(p.vehicle, p.integrator.dt_s, 1, (p.vehicle.kf, p.vehicle.km), True)[2])\n"
     )
     env = {**os.environ, "COP_STUDIO_CACHE": str(tmp_path), "PYTHONPATH": str(REPO)}
     first = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600)

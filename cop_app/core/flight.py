@@ -36,9 +36,7 @@ import hashlib
 import json
 import logging
 import os
-import shutil
 import subprocess
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -46,11 +44,14 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-import platformdirs
 
 from cop_app.config import MODEL_VERSION, Preset
 from cop_app.core import envelope, observability
 from cop_app.core.bezier import DecisionLayout, PiecewiseBezier, control_points_from_waypoints
+from cop_app.core.codegen import DEFAULT_CFLAGS, cache_dir, source_hash
+from cop_app.core.codegen import compile_function as _compile_one
+from cop_app.core.codegen import have_compiler as _have_compiler
+from cop_app.core.codegen import library_intact as _library_intact
 from cop_app.core.controller import NREF, lee_control
 from cop_app.core.model import NP, NU, NX, dynamics
 
@@ -63,16 +64,6 @@ N_CONSTRAINTS = 5
 flight-envelope KS aggregate (<= 0 feasible; :mod:`cop_app.core.envelope`)."""
 N_ENVELOPE = len(envelope.FAMILIES)
 """Envelope output: the true (not smoothed) largest normalised term of each family, -1 when off."""
-
-
-DEFAULT_CFLAGS = "-O3 -march=native -fno-math-errno"
-"""C compiler flags of the generated code (``$COP_STUDIO_CFLAGS`` overrides them)."""
-
-
-def cache_dir() -> Path:
-    """Compiled-library cache: ``$COP_STUDIO_CACHE`` or the user cache directory."""
-    env = os.environ.get("COP_STUDIO_CACHE")
-    return Path(env) if env else platformdirs.user_cache_path("cop-studio") / "casadi"
 
 
 # ----------------------------------------------------------------------------- structure
@@ -158,10 +149,10 @@ class FlightStructure:
 def _numerics_source_hash() -> str:
     """Hash of the modules that shape the expression graph: a code change never reuses a stale library."""
     here = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for name in ("model.py", "controller.py", "bezier.py", "observability.py", "envelope.py", "flight.py"):
-        h.update((here / name).read_bytes())
-    return h.hexdigest()[:16]
+    return source_hash(
+        here / name
+        for name in ("model.py", "controller.py", "bezier.py", "observability.py", "envelope.py", "flight.py")
+    )
 
 
 def _linear_operator(fn, n_in: int) -> np.ndarray:
@@ -509,47 +500,6 @@ class BuildInfo:
     libraries: dict[str, Path]
 
 
-def _compile_one(fn: ca.Function, key: str, directory: Path) -> Path:
-    """Generate C for one function, compile it with the system C compiler, return the library."""
-    lib = directory / f"cop_{key}_{fn.name()}.so"
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        name = f"cop_{key}_{fn.name()}.c"
-        cg = ca.CodeGenerator(name, {"with_header": False})
-        cg.add(fn)
-        cg.generate(tmp + os.sep)
-        cc = os.environ.get("CC", "cc")
-        # -O3 everywhere (paper preset, one bench run each: F_Pi/F_Theta gradients 21.2 ms at -O2,
-        # 16.4 ms at -O3; 30 perturbed flights 22.3 and 20.7 ms). -fno-math-errno only lets sqrt
-        # compile to one instruction: no value changes (unlike -ffast-math, which would)
-        flags = os.environ.get("COP_STUDIO_CFLAGS", DEFAULT_CFLAGS).split()
-        out = Path(tmp) / lib.name
-        cmd = [cc, *flags, "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / name), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True, timeout=1800)
-        digest = hashlib.sha256(out.read_bytes()).hexdigest()
-        os.replace(out, lib)  # atomic: concurrent builders never see a half-written library
-        side = Path(tmp) / "sha256"
-        side.write_text(digest)
-        os.replace(side, _checksum_path(lib))
-    return lib
-
-
-def _checksum_path(lib: Path) -> Path:
-    return lib.with_suffix(".sha256")
-
-
-def _library_intact(lib: Path) -> bool:
-    """True if the library exists and matches the checksum written when it was built.
-
-    Loading a truncated shared object can kill the process (SIGBUS) instead of raising, so the
-    file is checked before ``dlopen`` (about 2 ms for the whole set).
-    """
-    side = _checksum_path(lib)
-    try:
-        return lib.is_file() and side.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest()
-    except OSError:
-        return False
-
-
 def _compile(sym: SymbolicFlight, key: str, directory: Path) -> dict[str, Path]:
     """Compile every function into its own library, two compiler processes at a time."""
     from concurrent.futures import ThreadPoolExecutor
@@ -565,10 +515,6 @@ def _compile(sym: SymbolicFlight, key: str, directory: Path) -> dict[str, Path]:
 def library_paths(key: str) -> dict[str, Path]:
     """Cached library of each compiled function of a structure key."""
     return {n: cache_dir() / f"cop_{key}_{n}.so" for n in CompiledFlight._names}
-
-
-def _have_compiler() -> bool:
-    return shutil.which(os.environ.get("CC", "cc")) is not None
 
 
 class CompiledFlight:
