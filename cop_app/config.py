@@ -14,6 +14,7 @@ description and documented in the README.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -45,7 +46,60 @@ PRESET_DIR = data_dir("presets")
 """Presets shipped with COP Studio (``presets/*.toml``)."""
 
 MODEL_VERSION = "cop-model-3"
-"""Bumped whenever a change to the numerics changes results; part of every cache key."""
+"""Bumped whenever a change to the numerics changes results. Displayed as is; result keys use
+:func:`model_version`, which adds a hash of :data:`RESULT_CONSTANTS`."""
+
+RESULT_CONSTANTS: tuple[str, ...] = (
+    "cop_app.planning.optimize.FIRST_STEP",
+    "cop_app.planning.optimize.SOLVER_BACKOFF",
+    "cop_app.planning.optimize.CAP_WEIGHTS",
+    "cop_app.planning.optimize.CAP_RHO",
+    "cop_app.planning.optimize.CAP_BACKOFF",
+    "cop_app.planning.pipeline.SIS_WEIGHTS",
+    "cop_app.planning.pipeline.COP_WEIGHTS",
+    "cop_app.planning.pipeline.FILTER_RHO",
+    "cop_app.core.envelope.FEASIBILITY_TOL",
+    "cop_app.evaluation.monte_carlo.DIVERGED_ERROR_M",
+    "cop_app.estimation.ekf.PARAM_RANDOM_WALK_REL",
+    "cop_app.estimation.ekf.DIVERGENCE_FACTOR",
+    "cop_app.estimation.evaluate.INITIAL_STATE_STD",
+    "cop_app.estimation.evaluate.MIN_PARAM_STD_REL",
+    "cop_app.app.workers.MC_FLIGHTS",
+)
+"""Module constants outside the :class:`Preset` that change results (``module.NAME``): their values
+are hashed into :func:`model_version`, so editing one never reuses a stored result. A new such
+constant is added here (``tests/test_config.py`` checks that every entry resolves)."""
+
+
+def result_constants() -> dict[str, Any]:
+    """The current value of every :data:`RESULT_CONSTANTS` entry (imports the modules that hold them).
+
+    Raises:
+        PresetError: an entry names a module or a constant that does not exist.
+    """
+    import importlib
+
+    values = {}
+    for dotted in RESULT_CONSTANTS:
+        module, _, name = dotted.rpartition(".")
+        try:
+            values[dotted] = getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError) as exc:
+            raise PresetError(f"RESULT_CONSTANTS: {dotted} does not resolve ({exc})") from None
+    return values
+
+
+@functools.lru_cache(maxsize=1)
+def model_version() -> str:
+    """``MODEL_VERSION`` plus 8 hex digits of SHA-256 over :func:`result_constants` (JSON, sorted):
+    the version that result keys (:meth:`Preset.problem_key`, the campaign's evaluation key) carry.
+
+    Computed once per process; call ``model_version.cache_clear()`` after changing a constant at run
+    time (tests do). Compiled-library keys carry a hash of the numerics' source instead
+    (:mod:`cop_app.core.codegen`).
+    """
+    blob = json.dumps(result_constants(), sort_keys=True, default=float)
+    return f"{MODEL_VERSION}+{hashlib.sha256(blob.encode()).hexdigest()[:8]}"
 
 
 class PresetError(ValueError):
@@ -347,14 +401,14 @@ class Preset:
         return dataclasses.asdict(self)
 
     def problem_key(self) -> str:
-        """Content hash of everything that changes planning results, plus the model version."""
+        """Content hash of everything that changes planning results, plus :func:`model_version`."""
         d = self.to_dict()
         for k in ("name", "description", "estimation", "evaluation"):
             d.pop(k)
         d["trajectory"]["target"] = [float(v) for v in self.trajectory.resolved_target()]
         for k in ("target_seed", "target_low", "target_high"):  # only how a random target was drawn
             d["trajectory"].pop(k)
-        blob = json.dumps([MODEL_VERSION, d], sort_keys=True, default=float)
+        blob = json.dumps([model_version(), d], sort_keys=True, default=float)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def with_changes(self, **sections: Mapping[str, Any]) -> Preset:

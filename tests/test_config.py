@@ -14,6 +14,7 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cop_app import config
@@ -290,3 +291,42 @@ def test_with_changes_validates(demo_preset, changes, key):
     with pytest.raises(PresetError) as info:
         demo_preset.with_changes(**changes)
     assert key in str(info.value)
+
+
+# ------------------------------------------------------------------------------------------ model version
+def test_every_result_constant_resolves_to_a_number():
+    from cop_app import config
+
+    values = config.result_constants()
+    assert set(values) == set(config.RESULT_CONSTANTS) and len(config.RESULT_CONSTANTS) >= 12
+    for name, value in values.items():
+        flat = np.ravel(np.asarray(value, float))  # numbers or tuples of numbers, nothing else
+        assert flat.size >= 1 and np.all(np.isfinite(flat)), name
+
+
+def test_a_changed_result_constant_changes_the_model_version_and_every_result_key(demo_preset, monkeypatch):
+    from cop_app import config
+    from cop_app.evaluation import campaign
+    from cop_app.planning import optimize
+
+    config.model_version.cache_clear()
+    before = (config.model_version(), demo_preset.problem_key(), campaign.evaluation_key(demo_preset))
+    assert before[0].startswith(config.MODEL_VERSION + "+")
+    assert config.model_version() == before[0], "deterministic"
+    monkeypatch.setattr(optimize, "SOLVER_BACKOFF", (3e-3, 0.9))
+    config.model_version.cache_clear()
+    try:
+        after = (config.model_version(), demo_preset.problem_key(), campaign.evaluation_key(demo_preset))
+        assert all(a != b for a, b in zip(after, before, strict=True)), (before, after)
+    finally:
+        monkeypatch.undo()
+        config.model_version.cache_clear()
+    assert (config.model_version(), demo_preset.problem_key()) == before[:2]
+
+
+def test_a_result_constant_that_does_not_resolve_is_named(monkeypatch):
+    from cop_app import config
+
+    monkeypatch.setattr(config, "RESULT_CONSTANTS", ("cop_app.planning.optimize.NO_SUCH_CONSTANT",))
+    with pytest.raises(PresetError, match="NO_SUCH_CONSTANT"):
+        config.result_constants()

@@ -39,7 +39,11 @@ from cop_app.planning.optimize import Goal, OptimizationResult, decision_bounds,
 from cop_app.vocabulary import SINGLE_STAGES, STAGE_LABELS, STAGES, Stage  # noqa: F401 (re-exported)
 
 SIS_WEIGHTS = (0.5, 0.5, 0.0)
+"""Tchebycheff weights of SIS (Π and Θ, no observability)."""
 COP_WEIGHTS = (1 / 3, 1 / 3, 1 / 3)
+"""Tchebycheff weights of COP."""
+FILTER_RHO = 1e-4
+"""ρ of U_SIS as the posterior filter measures it (w = :data:`SIS_WEIGHTS`)."""
 
 Progress = Callable[[str, int, float], None]
 """progress(stage, evaluation, cost): called after every objective evaluation."""
@@ -114,13 +118,13 @@ class PlanResult:
 
     def u_sis(self, F) -> float:
         """U_SIS of objective values F (the posterior filter's measure)."""
-        return tch.tchebycheff(F, self.utopia, self.nadir, SIS_WEIGHTS, 1e-4, self.preset.planning.rho_normalised)
+        return tch.tchebycheff(F, self.utopia, self.nadir, SIS_WEIGHTS, FILTER_RHO, self.preset.planning.rho_normalised)
 
 
 def improvement_caps(init_F, utopia, nadir, normalised: bool, delta: float) -> tuple[float, float]:
     """(U_SIS cap, F_E2LOG cap) a point must stay strictly below to improve on INIT by δ in both:
     ((1 − δ) U_SIS(INIT), F_E2LOG(INIT) − δ |F_E2LOG(INIT)|)."""
-    u0 = tch.tchebycheff(init_F, utopia, nadir, SIS_WEIGHTS, 1e-4, normalised)
+    u0 = tch.tchebycheff(init_F, utopia, nadir, SIS_WEIGHTS, FILTER_RHO, normalised)
     e0 = float(init_F[2])
     return (1.0 - delta) * u0, e0 - delta * abs(e0)
 

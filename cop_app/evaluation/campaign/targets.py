@@ -12,7 +12,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from cop_app import vocabulary
-from cop_app.config import MODEL_VERSION, Preset, PresetError, check_target
+from cop_app.config import Preset, model_version, PresetError, check_target
 from cop_app.planning import pipeline
 from cop_app.planning import tchebycheff as tch
 
@@ -31,7 +31,7 @@ EVAL_BLOB = "campaign-eval"
 CAMPAIGN_VERSION = 2
 """Bumped when the content of :data:`EVAL_BLOB` changes; part of :func:`evaluation_key`."""
 
-U_SIS_RHO = 1e-4
+U_SIS_RHO = pipeline.FILTER_RHO
 """ρ of U_SIS as the posterior filter measures it (:meth:`cop_app.planning.pipeline.PlanResult.u_sis`)."""
 
 
@@ -115,7 +115,7 @@ def evaluation_key(preset: Preset) -> str:
     ``estimation``, the evaluated kinds, the model and campaign versions)."""
     d = preset.to_dict()
     blob = json.dumps(
-        [MODEL_VERSION, CAMPAIGN_VERSION, list(EVALUATED_KINDS), d["evaluation"], d["estimation"]],
+        [model_version(), CAMPAIGN_VERSION, list(EVALUATED_KINDS), d["evaluation"], d["estimation"]],
         sort_keys=True,
         default=float,
     )
