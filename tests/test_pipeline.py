@@ -190,6 +190,25 @@ def test_posterior_filter_keeps_only_points_that_improve_both_on_init(planned, f
     assert "posterior filter" in cop.result.message
 
 
+def test_the_filter_runs_on_an_unfiltered_stage_whatever_its_message(planned, demo_preset, tmp_path):
+    """Whether the filter ran is the stage's ``filtered`` field, not its message: a stored COP run
+    whose solver message happens to start with "posterior filter" is still filtered (once)."""
+    cop = planned.stages["cop"]
+    raw = dataclasses.replace(cop.result, message="posterior filter look-alike from the solver")
+    with ResultStore(tmp_path / "store.sqlite") as store:
+        store.put_problem(planned.problem_key, planned.preset.to_dict())
+        for name, st in planned.stages.items():
+            store.put_stage(planned.problem_key, name, st.to_payload())
+        store.put_stage(planned.problem_key, "cop", pipeline.StageResult("cop", raw).to_payload())
+        again = pipeline.plan(demo_preset, store=store)
+        stored = pipeline.StageResult.from_payload(store.get_stage(planned.problem_key, "cop"))
+    assert again.stages["cop"].filtered and stored.filtered
+    assert again.stages["cop"].result.message.startswith("posterior filter: ")
+    assert again.stages["cop"].result.message.count("posterior filter") == 2  # its own text kept once, behind
+    assert again.cop_accepted == planned.cop_accepted
+    np.testing.assert_array_equal(again.stages["cop"].z, cop.z)
+
+
 def _synthetic_cop(planned, rows) -> pipeline.StageResult:
     """A COP stage whose history holds the objective rows ``rows`` (all feasible, at INIT's z)."""
     F = np.asarray(rows, float).reshape(-1, 3)
@@ -374,6 +393,7 @@ def test_second_identical_plan_is_answered_from_the_store(planned, demo_preset, 
         np.testing.assert_array_equal(again.stages[name].F, planned.stages[name].F, err_msg=name)
         np.testing.assert_array_equal(again.stages[name].z, planned.stages[name].z, err_msg=name)
         assert again.stages[name].accepted == planned.stages[name].accepted
+    assert again.stages["cop"].filtered and planned.stages["cop"].filtered
     np.testing.assert_array_equal(again.utopia, planned.utopia)
     np.testing.assert_array_equal(again.nadir, planned.nadir)
     assert again.cop_accepted == planned.cop_accepted

@@ -58,6 +58,9 @@ class StageResult:
     weights: tuple[float, ...] | None = None
     rho: float | None = None
     accepted: bool = True
+    """False when the posterior filter rejected the run (COP only)."""
+    filtered: bool = False
+    """True once :func:`posterior_filter` has judged this stage (COP only; stored with it)."""
     point_id: int | None = None
     from_store: bool = False
     """True when an identical stored point answered the request (nothing was optimised)."""
@@ -77,6 +80,7 @@ class StageResult:
             "weights": None if self.weights is None else list(self.weights),
             "rho": self.rho,
             "accepted": self.accepted,
+            "filtered": self.filtered,
         }
 
     @classmethod
@@ -88,6 +92,7 @@ class StageResult:
             weights=None if w is None else tuple(w),
             rho=d.get("rho"),
             accepted=bool(d.get("accepted", True)),
+            filtered=bool(d.get("filtered", False)),
             point_id=point_id,
         )
 
@@ -352,7 +357,7 @@ def plan(
     )
     if "cop" in done:
         cop = done["cop"]
-        if not cop.result.message.startswith("posterior filter"):
+        if not cop.filtered:
             cop = posterior_filter(result, cop)
             done["cop"] = cop
             if store is not None and cop.result.status != "cancelled":
@@ -387,7 +392,7 @@ def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
         if planning.cop_mode == "constrained":
             why = "constrained COP found no feasible point: " + why
         res = dataclasses.replace(res, message=f"posterior filter: {why}; " + res.message)
-        return dataclasses.replace(stage, result=res, accepted=False)
+        return dataclasses.replace(stage, result=res, accepted=False, filtered=True)
     k = int(np.flatnonzero(ok)[np.argmin(h["U"][ok])])
     flight = get_flight(result.preset)
     z = h["z"][k]
@@ -401,7 +406,7 @@ def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
         U=float(h["U"][k]),
         message=f"posterior filter: iterate {k + 1} of {len(h['U'])} (run stopped: {res.message})",
     )
-    return dataclasses.replace(stage, result=res, accepted=True)
+    return dataclasses.replace(stage, result=res, accepted=True, filtered=True)
 
 
 def computed_points(result: PlanResult, store=None) -> list[StageResult]:
