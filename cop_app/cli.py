@@ -2,8 +2,8 @@
 
 Every expected failure (a malformed preset, weights off the simplex, ρ out of range, a target
 outside the box, an unusable output path, a damaged store, a bad host or a busy port) ends in a
-one-line ``error: ...`` naming the field and the allowed range, and exit status 2; never a
-traceback. Every argument is checked before the result store is opened, so a refused command
+one-line ``error: ...`` naming the field and the allowed range, and exit status 2 (with ``-v``, the
+traceback before it). Any other exception is a bug: it propagates with its traceback (exit status 1). Every argument is checked before the result store is opened, so a refused command
 leaves no file behind; a path that is not a COP Studio store is never written, moved or created.
 """
 
@@ -17,12 +17,13 @@ import os
 import sys
 import tempfile
 import time
+import traceback
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from cop_app.config import PresetError, available_presets, check_campaign_targets, load_preset
+from cop_app.config import InputError, PresetError, available_presets, check_campaign_targets, load_preset
 from cop_app.vocabulary import STAGES
 
 KINDS = STAGES
@@ -32,7 +33,7 @@ POINT_ID_MAX = 2**63 - 1
 """SQLite integer ids are signed 64-bit."""
 
 
-class CliError(ValueError):
+class CliError(InputError):
     """A command-line argument is invalid (one-line message naming the option)."""
 
 
@@ -397,6 +398,15 @@ def cmd_export(args) -> int:
 
 
 def cmd_serve(args) -> int:
+    from cop_app.app.access import BindError
+
+    try:
+        return _serve(args)
+    except BindError as exc:  # a host or port the user gave (a ValueError of the app layer)
+        raise CliError(str(exc)) from None
+
+
+def _serve(args) -> int:
     from cop_app.app.access import check_bind  # light: the address is checked before viser is imported
     from cop_app.io.store import check_store_path, default_store_path
 
@@ -603,7 +613,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (PresetError, StoreError, ValueError, OSError) as exc:
+    except (InputError, StoreError, OSError) as exc:  # what the user gave, or the machine: one line
+        if args.verbose:
+            traceback.print_exc()
         text = " ".join(str(exc).split()) or type(exc).__name__
         print(f"error: {text}", file=sys.stderr)
         return 2

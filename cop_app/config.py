@@ -102,7 +102,12 @@ def model_version() -> str:
     return f"{MODEL_VERSION}+{hashlib.sha256(blob.encode()).hexdigest()[:8]}"
 
 
-class PresetError(ValueError):
+class InputError(ValueError):
+    """Base of the errors caused by what a user gave (a preset, an option, a file to read): the command
+    line shows these as one ``error: ...`` line, every other exception as a traceback (a bug)."""
+
+
+class PresetError(InputError):
     """A preset (or a value set on the command line / in the UI) is invalid."""
 
 

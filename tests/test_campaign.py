@@ -498,3 +498,46 @@ def test_zero_perturbation_gives_the_nominal_error_and_errors_grow_with_the_leve
 if __name__ == "__main__":
     write_golden()
     sys.stdout.write(f"wrote {GOLDEN}\n")
+
+
+# ------------------------------------------------------------------------------------------------ progress drain
+class _FlakyQueue:
+    """A task queue whose first ``fail`` reads raise, then hands out ``messages`` once."""
+
+    def __init__(self, fail: int, messages=()):
+        self.fail, self.messages, self.reads = fail, list(messages), 0
+
+    def get(self, timeout=None):
+        import queue
+
+        self.reads += 1
+        if self.reads <= self.fail:
+            raise OSError("connection to the queue lost")
+        if self.messages:
+            return self.messages.pop(0)
+        raise queue.Empty
+
+
+def test_the_progress_drain_retries_a_bounded_number_of_times_and_logs_each(monkeypatch, caplog):
+    from cop_app.evaluation.campaign import progress
+
+    monkeypatch.setattr(progress, "DRAIN_RETRIES", 3)
+    monkeypatch.setattr(progress, "DRAIN_RETRY_WAIT_S", 0.01)
+    tracker = progress.Tracker(1, None)
+    with caplog.at_level("WARNING", logger=progress.__name__):
+        drain = progress.Drain(_FlakyQueue(fail=10**6), tracker)
+        drain.thread.join(timeout=10.0)
+    assert not drain.thread.is_alive() and drain.given_up
+    retries = [r for r in caplog.records if "retry" in r.getMessage()]
+    assert [r.getMessage().split("retry ")[1].split(" in")[0] for r in retries] == ["1 of 3", "2 of 3", "3 of 3"]
+    assert any(r.levelname == "ERROR" and "4 times in a row" in r.getMessage() for r in caplog.records)
+
+    # a queue that recovers: the count starts again and its messages arrive
+    tracker.update("stage", 0, running="queued")
+    source = _FlakyQueue(fail=3, messages=[("phase", 0, "evaluation")])
+    drain = progress.Drain(source, tracker)
+    deadline = time.monotonic() + 10.0
+    while tracker.running.get(0) != "evaluation" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    drain.close()
+    assert tracker.running[0] == "evaluation" and not drain.given_up

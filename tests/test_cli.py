@@ -306,3 +306,43 @@ def test_an_identical_point_is_answered_from_the_store(first_plan, cli_store, ca
     assert _table_rows(again)[f"point-{points[0]['id']}"][:-1] == first_row[:-1]
     with ResultStore(cli_store) as s:
         assert len([p for p in s.list_points(key) if p["weights"] == [0.2, 0.3, 0.5]]) == 1
+
+
+# ------------------------------------------------------------------------------------------ errors vs. bugs
+def test_an_internal_value_error_is_a_traceback_not_an_input_error(monkeypatch, capsys):
+    """Only what the user gave (InputError: PresetError, CliError, ...) becomes ``error:`` with exit 2;
+    a ValueError from inside the code is a bug and propagates with its traceback."""
+    import cop_app.cli as cli_module
+
+    def broken(args):
+        raise ValueError("an internal invariant broke")
+
+    monkeypatch.setattr(cli_module, "cmd_presets", broken)
+    with pytest.raises(ValueError, match="internal invariant"):
+        cli_module.main(["presets"])
+    assert "error:" not in capsys.readouterr().err
+
+
+def test_an_input_error_is_one_line_and_with_verbose_also_its_traceback(capsys):
+    import cop_app.cli as cli_module
+
+    assert cli_module.main(["plan", "--rho", "0", "--no-store"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "--rho" in err and len(err.strip().splitlines()) == 1, err
+    assert cli_module.main(["-v", "plan", "--rho", "0", "--no-store"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and err.strip().splitlines()[-1].startswith("error:"), err
+
+
+def test_the_campaign_command_keeps_bugs_and_input_errors_apart(monkeypatch, tmp_path, capsys):
+    from cop_app.evaluation import campaign
+
+    def broken(*args, **kwargs):
+        raise ValueError("an internal invariant broke")
+
+    monkeypatch.setattr(campaign.cli, "run_campaign_cli", broken)
+    with pytest.raises(ValueError, match="internal invariant"):
+        campaign.main(["--targets", "1", "--out", str(tmp_path / "out")])
+    assert campaign.main(["-v", "--targets", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("error: --targets"), err

@@ -76,10 +76,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cop_app.config import MODEL_VERSION, Preset
+from cop_app.config import MODEL_VERSION, InputError, Preset
 from cop_app.core.bezier import N_DIM, POLY_CSV_DEGREE, POLY_CSV_HEADER, PiecewiseBezier, polynomial_rows
 from cop_app.core.flatness import FlatState, flat_state_of_curve
 from cop_app.core.flight import FlightStructure, get_flight
+
+
+class ExportError(InputError):
+    """An export option or a file to read is invalid (the message names the option or the line)."""
+
 
 SAMPLED_FORMAT = "cop-sampled-trajectory/2"
 """Value of the ``format`` metadata entry of the sampled CSV; bumped when its columns or meaning change."""
@@ -137,7 +142,7 @@ _FLIGHT_REST = (
 def sampled_columns(quaternion: str = "wxyz") -> tuple[str, ...]:
     """Columns of the sampled CSV in file order for a quaternion order (``"wxyz"`` or ``"xyzw"``)."""
     if quaternion not in QUATERNION_ORDERS:
-        raise ValueError(f"quaternion: {quaternion!r} is not allowed; expected one of 'wxyz', 'xyzw'")
+        raise ExportError(f"quaternion: {quaternion!r} is not allowed; expected one of 'wxyz', 'xyzw'")
     flat = (*_FLAT_QUAT[quaternion], *_FLAT_REST)
     flight = ("x_m", "y_m", "z_m", *_FLIGHT_QUAT[quaternion], *_FLIGHT_REST)
     return ("t_s", *REFERENCE_COLUMNS, *flat, *flight)
@@ -183,7 +188,7 @@ class ExportOptions:
         object.__setattr__(self, "rate_hz", _check_rate(self.rate_hz))
         lo, hi = TIMESCALE_RANGE
         if not _is_number(self.timescale) or not lo <= self.timescale <= hi:
-            raise ValueError(f"timescale: {self.timescale!r} is outside the allowed range [{lo:g}, {hi:g}]")
+            raise ExportError(f"timescale: {self.timescale!r} is outside the allowed range [{lo:g}, {hi:g}]")
         object.__setattr__(self, "timescale", float(self.timescale))
         for name in ("offset_m", "start_at_m"):
             value = getattr(self, name)
@@ -191,7 +196,7 @@ class ExportOptions:
                 continue
             vec = np.asarray(value, dtype=float).ravel() if _all_numbers(value) else np.array([])
             if vec.shape != (3,) or not np.all(np.isfinite(vec)):
-                raise ValueError(f"{name}: expected 3 finite numbers X Y Z [m], got {value!r}")
+                raise ExportError(f"{name}: expected 3 finite numbers X Y Z [m], got {value!r}")
             object.__setattr__(self, name, tuple(float(v) for v in vec))
         for name, allowed in (
             ("yaw", YAW_MODES),
@@ -200,12 +205,12 @@ class ExportOptions:
             ("single_piece", SINGLE_PIECE_MODES),
         ):
             if getattr(self, name) not in allowed:
-                raise ValueError(
+                raise ExportError(
                     f"{name}: {getattr(self, name)!r} is not allowed; expected one of {', '.join(map(repr, allowed))}"
                 )
         if self.floor_z_m is not None:
             if not _is_number(self.floor_z_m) or not math.isfinite(self.floor_z_m):
-                raise ValueError(f"floor_z_m: expected a finite number [m], got {self.floor_z_m!r}")
+                raise ExportError(f"floor_z_m: expected a finite number [m], got {self.floor_z_m!r}")
             object.__setattr__(self, "floor_z_m", float(self.floor_z_m))
 
     def offset_for(self, start: ArrayLike) -> np.ndarray:
@@ -230,21 +235,21 @@ def _all_numbers(value: Any) -> bool:
 def _check_rate(rate_hz: float) -> float:
     lo, hi = RATE_RANGE_HZ
     if not _is_number(rate_hz):
-        raise ValueError(f"rate_hz: expected a number in [{lo:g}, {hi:g}] Hz, got {rate_hz!r}")
+        raise ExportError(f"rate_hz: expected a number in [{lo:g}, {hi:g}] Hz, got {rate_hz!r}")
     if not math.isfinite(rate_hz) or not lo <= rate_hz <= hi:
-        raise ValueError(f"rate_hz: {rate_hz!r} is outside the allowed range [{lo:g}, {hi:g}] Hz")
+        raise ExportError(f"rate_hz: {rate_hz!r} is outside the allowed range [{lo:g}, {hi:g}] Hz")
     return float(rate_hz)
 
 
 def _check_inputs(structure: FlightStructure, z: ArrayLike, start: ArrayLike, target: ArrayLike):
     z = np.asarray(z, dtype=float).ravel()
     if z.size != structure.n_dec:
-        raise ValueError(f"z: expected {structure.n_dec} entries (interior way-points + end offset), got {z.size}")
+        raise ExportError(f"z: expected {structure.n_dec} entries (interior way-points + end offset), got {z.size}")
     start = np.asarray(start, dtype=float).ravel()
     target = np.asarray(target, dtype=float).ravel()
     for name, v in (("start", start), ("target", target)):
         if v.shape != (N_DIM,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name}: expected 4 finite numbers x, y, z [m], yaw [rad], got shape {v.shape}")
+            raise ExportError(f"{name}: expected 4 finite numbers x, y, z [m], yaw [rad], got shape {v.shape}")
     return z, start, target
 
 
@@ -400,7 +405,9 @@ def _flight_scipy(preset: Preset, curve: PiecewiseBezier, start: np.ndarray, t: 
         t_eval=np.clip(t, 0.0, curve.duration_s),
     )
     if sol.status != 0:
-        raise ValueError(f"timescale: the closed loop on the time-scaled reference failed to integrate ({sol.message})")
+        raise ExportError(
+            f"timescale: the closed loop on the time-scaled reference failed to integrate ({sol.message})"
+        )
     y = sol.y.T
     u = np.array([control(tk, yk)[0] for tk, yk in zip(t, y, strict=True)])
     states = y[:, _FLIGHT_STATE_ROWS]
@@ -914,21 +921,21 @@ def read_sampled_csv(text: str) -> dict[str, Any]:
             meta[key.strip()] = value.strip() if sep else ""
         i += 1
     if i == len(lines):
-        raise ValueError("sampled CSV: no column-header line")
+        raise ExportError("sampled CSV: no column-header line")
     names = [name.strip() for name in lines[i].split(",")]
     if len(set(names)) != len(names):
-        raise ValueError(f"sampled CSV line {i + 1}: repeated column names")
+        raise ExportError(f"sampled CSV line {i + 1}: repeated column names")
     rows = []
     for number, line in enumerate(lines[i + 1 :], start=i + 2):
         if not line.strip():
             continue
         fields = line.split(",")
         if len(fields) != len(names):
-            raise ValueError(f"sampled CSV line {number}: expected {len(names)} fields, got {len(fields)}")
+            raise ExportError(f"sampled CSV line {number}: expected {len(names)} fields, got {len(fields)}")
         try:
             rows.append([float(f) for f in fields])
         except ValueError:
-            raise ValueError(f"sampled CSV line {number}: not a number in {line[:80]!r}") from None
+            raise ExportError(f"sampled CSV line {number}: not a number in {line[:80]!r}") from None
     data = np.array(rows, dtype=float).reshape(len(rows), len(names))
     out: dict[str, Any] = {name: data[:, k].copy() for k, name in enumerate(names)}
     out["meta"] = meta
@@ -938,14 +945,14 @@ def read_sampled_csv(text: str) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------- polynomial CSV
 def _poly_curve(curve: PiecewiseBezier, options: ExportOptions) -> tuple[PiecewiseBezier, str | None]:
     if options.yaw == "wrapped":
-        raise ValueError(
+        raise ExportError(
             "yaw: 'wrapped' applies to the sampled CSV only; a polynomial's yaw must stay continuous "
             "(use yaw='unwrapped' for fmt='poly')"
         )
     if curve.pieces > 1:
         return curve, None
     if options.single_piece == "refuse":
-        raise ValueError(
+        raise ExportError(
             "single_piece: a one-piece trajectory gives a one-row polynomial file, which Crazyswarm's loader "
             "(numpy.loadtxt without ndmin=2) cannot read; use single_piece='split' or more trajectory.pieces"
         )
@@ -1020,7 +1027,7 @@ def read_polynomial_csv(text: str) -> list[tuple[float, np.ndarray]]:
         if not line.lstrip().startswith("#"):
             break
     if header_at is None:
-        raise ValueError(
+        raise ExportError(
             "polynomial CSV: the header must start with duration,x^0,...,yaw^7 (or Duration, or '# duration')"
         )
 
@@ -1036,13 +1043,13 @@ def read_polynomial_csv(text: str) -> list[tuple[float, np.ndarray]]:
             continue
         parts = fields(line)
         if len(parts) < width:
-            raise ValueError(f"polynomial CSV line {number}: expected {width} fields, got {len(parts)}")
+            raise ExportError(f"polynomial CSV line {number}: expected {width} fields, got {len(parts)}")
         try:
             values = np.array([float(f) for f in parts[:width]])
         except ValueError:
-            raise ValueError(f"polynomial CSV line {number}: not a number in {line[:80]!r}") from None
+            raise ExportError(f"polynomial CSV line {number}: not a number in {line[:80]!r}") from None
         if not values[0] > 0.0:
-            raise ValueError(f"polynomial CSV line {number}: duration must be > 0, got {values[0]!r}")
+            raise ExportError(f"polynomial CSV line {number}: duration must be > 0, got {values[0]!r}")
         pieces.append((float(values[0]), values[1:].reshape(N_DIM, _POLY_COEFFS)))
     return pieces
 
@@ -1060,7 +1067,7 @@ def evaluate_polynomial_csv(rows: list[tuple[float, np.ndarray]], t: ArrayLike, 
         (M, 4) x, y, z [m], yaw [rad] (per s^order).
     """
     if not rows:
-        raise ValueError("rows: expected at least one piece")
+        raise ExportError("rows: expected at least one piece")
     durations = np.array([d for d, _ in rows], dtype=float)
     coeffs = np.stack([np.asarray(c, dtype=float) for _, c in rows])  # (n, 4, K)
     for _ in range(order):
@@ -1120,7 +1127,7 @@ def export_bundle(
         ValueError: naming ``format`` and the allowed values for another ``fmt``, or the bad option.
     """
     if fmt not in FORMATS:
-        raise ValueError(f"format: {fmt!r} is not allowed; expected one of {', '.join(map(repr, FORMATS))}")
+        raise ExportError(f"format: {fmt!r} is not allowed; expected one of {', '.join(map(repr, FORMATS))}")
     options = options or ExportOptions()
     structure = FlightStructure(preset)
     z, start, target = _check_inputs(structure, z, start, target)
@@ -1180,6 +1187,6 @@ def export_trajectory(
         ValueError: naming ``format`` and the allowed values for another ``fmt``; naming ``rate_hz`` for a bad rate.
     """
     if fmt not in FORMATS:
-        raise ValueError(f"format: {fmt!r} is not allowed; expected one of {', '.join(map(repr, FORMATS))}")
+        raise ExportError(f"format: {fmt!r} is not allowed; expected one of {', '.join(map(repr, FORMATS))}")
     options = _options(options or ExportOptions(metadata="comments"), rate_hz)
     return export_bundle(preset, z, start, target, fmt=fmt, options=options, label=label).main

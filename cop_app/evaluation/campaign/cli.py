@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import traceback
 from pathlib import Path
 
-from cop_app.config import Preset, load_preset
+from cop_app.config import InputError, Preset, load_preset
 from cop_app.evaluation.campaign.progress import ProgressLine
 from cop_app.evaluation.campaign.runner import run_campaign
 from cop_app.evaluation.campaign.targets import CampaignError
@@ -99,7 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--shared-init", action="store_true", help="one initial trajectory seed (planning.seed) for every target"
     )
+    ap.add_argument("-v", "--verbose", action="store_true", help="log debug messages; tracebacks with errors")
     args = ap.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         _check_cli_arguments(args)  # every argument before the store is opened or anything runs
         store = ResultStore(args.store) if args.store else None
@@ -119,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             if store is not None:
                 store.close()
-    except (ValueError, StoreError) as exc:  # PresetError, CampaignError, a damaged store
+    except (InputError, StoreError, OSError) as exc:  # PresetError, CampaignError, a damaged store, the disk
+        if args.verbose:
+            traceback.print_exc()
         sys.stderr.write(f"error: {exc}\n")
         return 2

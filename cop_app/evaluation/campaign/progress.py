@@ -82,6 +82,12 @@ class DirectChannel:
         self.tracker.message(msg)
 
 
+DRAIN_RETRIES = 20
+"""Consecutive failed reads of the tasks' queue after which the progress drain gives up (logged each)."""
+DRAIN_RETRY_WAIT_S = 0.5
+"""s between two reads of the tasks' queue after a failed one."""
+
+
 class Drain:
     """A thread moving messages from the tasks' queue to the tracker.
 
@@ -93,6 +99,8 @@ class Drain:
     def __init__(self, source, tracker: Tracker, batch: bool = False):
         self.source, self.tracker, self.batch = source, tracker, batch
         self.stop = threading.Event()
+        self.given_up = False
+        """True when the queue failed more than :data:`DRAIN_RETRIES` times in a row."""
         self.thread = threading.Thread(target=self._run, name="campaign-progress", daemon=True)
         self.thread.start()
 
@@ -108,13 +116,36 @@ class Drain:
             return []
 
     def _run(self) -> None:
+        failures = 0  # consecutive failed reads
         while not self.stop.is_set():
             try:
                 messages = self._fetch()
-            except Exception:  # a queue closed at shutdown, a lost scheduler connection
-                if self.stop.wait(0.5):
+            except Exception as exc:  # a queue closed at shutdown, a lost scheduler connection
+                if self.stop.is_set():
+                    return
+                failures += 1
+                if failures > DRAIN_RETRIES:
+                    log.error(
+                        "campaign progress: the task queue failed %d times in a row (%s: %s); progress "
+                        "display stopped, the campaign goes on",
+                        failures,
+                        type(exc).__name__,
+                        exc,
+                    )
+                    self.given_up = True
+                    return
+                log.warning(
+                    "campaign progress: reading the task queue failed (%s: %s); retry %d of %d in %.1f s",
+                    type(exc).__name__,
+                    exc,
+                    failures,
+                    DRAIN_RETRIES,
+                    DRAIN_RETRY_WAIT_S,
+                )
+                if self.stop.wait(DRAIN_RETRY_WAIT_S):
                     return
                 continue
+            failures = 0
             for msg in messages:
                 try:
                     self.tracker.message(msg)

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from cop_app import vocabulary
-from cop_app.config import Preset, model_version, PresetError, check_target
+from cop_app.config import InputError, Preset, PresetError, check_target, model_version
 from cop_app.planning import pipeline
 from cop_app.planning import tchebycheff as tch
 
@@ -35,7 +35,7 @@ U_SIS_RHO = pipeline.FILTER_RHO
 """ρ of U_SIS as the posterior filter measures it (:meth:`cop_app.planning.pipeline.PlanResult.u_sis`)."""
 
 
-class CampaignError(ValueError):
+class CampaignError(InputError):
     """The campaign cannot run as asked (bad arguments, Dask missing or unreachable)."""
 
 
