@@ -312,7 +312,37 @@ def cmd_export(args) -> int:
     preset, target = _preset_from_args(args)
     if args.n_jc is not None:
         preset = preset.with_changes(trajectory={"n_jc": args.n_jc})
-    # validate the output options before planning (a plan may take minutes)
+    options = _export_options(args)  # the output options before planning (a plan may take minutes)
+    kind, point_id = _export_kind(args)
+    out = _check_out_file(args.out) if args.out else None
+    problem = pipeline.problem_for(preset, target)
+    stage = _export_stage(args, problem, kind, point_id)
+    envelope = getattr(stage.result, "envelope", None) or None
+    bundle = export.export_bundle(
+        problem,
+        stage.z,
+        np.asarray(problem.trajectory.start),
+        problem.trajectory.resolved_target(),
+        fmt=args.format,
+        options=options,
+        label=kind,
+        envelope=envelope,
+    )
+    _write_bundle(bundle, out, args.format)
+    print(bundle.report.to_text())
+    if not bundle.report.ok:
+        print(
+            f"warning: the trajectory exceeds {len(bundle.report.violations)} limit(s) of {preset.vehicle.airframe}",
+            file=sys.stderr,
+        )
+        return 1 if args.strict else 0
+    return 0
+
+
+def _export_options(args):
+    """The :class:`~cop_app.io.export.ExportOptions` of ``cop-app export``, every option checked."""
+    from cop_app.io import export
+
     if args.format not in export.FORMATS:
         raise PresetError(
             f"--format: {args.format!r} is not allowed; expected one of {', '.join(map(repr, export.FORMATS))}"
@@ -338,6 +368,11 @@ def cmd_export(args) -> int:
     )
     if args.format == "poly" and args.yaw == "wrapped":
         raise PresetError("--yaw: 'wrapped' applies to --format csv only (a polynomial's yaw stays continuous)")
+    return options
+
+
+def _export_kind(args) -> tuple[str, int | None]:
+    """(``--kind``, the stored point's id for ``point-ID`` or None), checked."""
     kind, point_id = args.kind, None
     if kind.startswith("point-") and kind[6:].isdigit():
         point_id = int(kind[6:])
@@ -347,8 +382,13 @@ def cmd_export(args) -> int:
             raise PresetError("--kind point-ID needs the store (drop --no-store)")
     elif kind not in KINDS:
         raise PresetError(f"--kind: {kind[:40]!r} is not allowed; expected one of {', '.join(KINDS)} or point-ID")
-    out = _check_out_file(args.out) if args.out else None
-    problem = pipeline.problem_for(preset, target)
+    return kind, point_id
+
+
+def _export_stage(args, problem, kind: str, point_id: int | None):
+    """The stage to export: planned (or loaded) ``kind``, or the stored point ``point_id``."""
+    from cop_app.planning import pipeline
+
     store = _store(args)
     if point_id is None:
         result = pipeline.plan(problem, store=store, progress=_Progress())
@@ -365,21 +405,15 @@ def cmd_export(args) -> int:
         )
     if not stage.accepted:
         print(f"warning: the {kind} result was rejected by the posterior filter: not a COP trajectory", file=sys.stderr)
-    envelope = getattr(stage.result, "envelope", None) or None
-    bundle = export.export_bundle(
-        problem,
-        stage.z,
-        np.asarray(problem.trajectory.start),
-        problem.trajectory.resolved_target(),
-        fmt=args.format,
-        options=options,
-        label=kind,
-        envelope=envelope,
-    )
+    return stage
+
+
+def _write_bundle(bundle, out: Path | None, fmt: str) -> None:
+    """The export's main file (``out`` or its own name) and its companion files beside it."""
     (name, data), *extra = bundle.files.items()
     out = out if out is not None else _check_out_file(name)
     _write_file(out, data)
-    print(f"wrote {out} ({len(data)} bytes, {args.format})")
+    print(f"wrote {out} ({len(data)} bytes, {fmt})")
     for extra_name, extra_data in extra:
         path = _check_out_file(out.with_name(out.name + extra_name[len(name) :]))
         _write_file(path, extra_data)
@@ -387,14 +421,6 @@ def cmd_export(args) -> int:
     note = bundle.metadata.get("pieces_note")
     if note:
         print(f"note: {note}")
-    print(bundle.report.to_text())
-    if not bundle.report.ok:
-        print(
-            f"warning: the trajectory exceeds {len(bundle.report.violations)} limit(s) of {preset.vehicle.airframe}",
-            file=sys.stderr,
-        )
-        return 1 if args.strict else 0
-    return 0
 
 
 def cmd_serve(args) -> int:
@@ -495,18 +521,32 @@ def cmd_presets(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``cop-app`` argument parser: one sub-command each, built by ``_add_<command>``."""
     ap = _Parser(prog="cop-app", description=__doc__.splitlines()[0])
-    ap.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log debug messages; tracebacks with errors")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_serve(sub)
+    _add_plan(sub)
+    _add_export(sub)
+    _add_front(sub)
+    _add_campaign(sub)
+    _add_bench(sub)
+    _add_store(sub)
+    _add_presets(sub)
+    return ap
 
-    def common(p, store=True):
-        p.add_argument("--preset", default="demo", help="preset name in presets/ or a TOML path (default: demo)")
-        p.add_argument("--seed", type=int, help="seed of the random target and of the initial way-points")
-        p.add_argument("--target", type=float, nargs="+", metavar="V", help="target X Y Z [YAW] (m, rad)")
-        if store:
-            p.add_argument("--store", help="result store path (default: $COP_STUDIO_STORE or the user data dir)")
-            p.add_argument("--no-store", action="store_true", help="do not read or write the result store")
 
+def _common(p, store: bool = True) -> None:
+    """The options every planning command takes: preset, seed, target and (``store``) the store."""
+    p.add_argument("--preset", default="demo", help="preset name in presets/ or a TOML path (default: demo)")
+    p.add_argument("--seed", type=int, help="seed of the random target and of the initial way-points")
+    p.add_argument("--target", type=float, nargs="+", metavar="V", help="target X Y Z [YAW] (m, rad)")
+    if store:
+        p.add_argument("--store", help="result store path (default: $COP_STUDIO_STORE or the user data dir)")
+        p.add_argument("--no-store", action="store_true", help="do not read or write the result store")
+
+
+def _add_serve(sub) -> None:
     p = sub.add_parser("serve", help="the dashboard in the browser")
     p.add_argument("--preset", default="demo")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1, loopback only)")
@@ -519,8 +559,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store")
     p.set_defaults(func=cmd_serve)
 
+
+def _add_plan(sub) -> None:
     p = sub.add_parser("plan", help="run the COP pipeline and print every stage")
-    common(p)
+    _common(p)
     p.add_argument(
         "--weights", type=float, nargs=3, metavar="W", help="also compute this (w_Pi, w_Theta, w_E2LOG) point"
     )
@@ -529,8 +571,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes for the independent stages")
     p.set_defaults(func=cmd_plan)
 
+
+def _add_export(sub) -> None:
     p = sub.add_parser("export", help="write a planned trajectory as CSV")
-    common(p)
+    _common(p)
     p.add_argument("--kind", default="cop", help="init|pi|theta|e2log|sis|cop|point-ID")
     p.add_argument("--format", default="csv", help="csv (sampled) or poly (Crazyswarm piecewise polynomial)")
     p.add_argument("--rate", type=float, default=100.0, help="sampling rate of the csv format, Hz")
@@ -558,8 +602,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="also write a result that is not usable (e.g. infeasible)")
     p.set_defaults(func=cmd_export)
 
+
+def _add_front(sub) -> None:
     p = sub.add_parser("front", help="sweep the Pareto front on the worker pool and write it as CSV")
-    common(p)
+    _common(p)
     p.add_argument("--step", type=float, default=0.25, help="weight grid step 1/m (default 0.25: 15 points)")
     p.add_argument("--rho", type=float, help="augmentation rho in [1e-4, 1e-2] (default: the preset's)")
     p.add_argument("--workers", type=int, default=2)
@@ -567,8 +613,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="front.csv", help="output CSV (default front.csv)")
     p.set_defaults(func=cmd_front)
 
+
+def _add_campaign(sub) -> None:
     p = sub.add_parser("campaign", help="the paper's evaluation campaign with an HTML report")
-    common(p)
+    _common(p)
     p.add_argument("--targets", type=int, default=20, help="number of seeded targets (paper: 20; at most 1000)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT (default: local processes)")
@@ -586,6 +634,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="campaign-out")
     p.set_defaults(func=cmd_campaign)
 
+
+def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="measure speed against the SciPy baseline")
     p.add_argument("--preset", default="paper")
     p.add_argument("--json", help="also write the figures to this JSON file")
@@ -593,15 +643,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--build", action="store_true", help="also time a first build in a fresh cache")
     p.set_defaults(func=cmd_bench)
 
+
+def _add_store(sub) -> None:
     p = sub.add_parser("store", help="check, repair or export a result store")
     p.add_argument("action", choices=("check", "repair", "export"))
     p.add_argument("store", nargs="?", help="store path (default: $COP_STUDIO_STORE or the user data dir)")
     p.add_argument("--out", help="export: the JSON file to write")
     p.set_defaults(func=cmd_store)
 
+
+def _add_presets(sub) -> None:
     p = sub.add_parser("presets", help="list the shipped presets")
     p.set_defaults(func=cmd_presets)
-    return ap
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -271,15 +271,7 @@ def plan(
     get_flight(problem)  # build or load the library here once, before executor workers need it
     pd = problem.to_dict()
     limits = _limits(problem, None)
-    done: dict[str, StageResult] = {}
-    from_store: list[str] = []
-    if store is not None:
-        store.put_problem(key, pd)
-        for name in stages:
-            payload = store.get_stage(key, name)
-            if payload is not None and payload["result"]["status"] != "cancelled":
-                done[name] = StageResult.from_payload(payload)
-                from_store.append(name)
+    done, from_store = _stored_stages(store, key, pd, stages)
 
     def finish(stage: StageResult) -> StageResult:
         done[stage.name] = stage
@@ -297,18 +289,7 @@ def plan(
     z_init = init.z
     if not init.result.ok:  # nothing to optimise from: report why, store nothing
         nan = np.full(3, np.nan)
-        return PlanResult(
-            preset=problem,
-            problem_key=key,
-            target=problem.trajectory.resolved_target(),
-            stages=done,
-            utopia=nan,
-            nadir=nan,
-            payoff=np.full((3, 3), np.nan),
-            cop_accepted=False,
-            wall_time_s=time.perf_counter() - t0,
-            from_store=from_store,
-        )
+        return _plan_result(problem, key, done, nan, nan, np.full((3, 3), np.nan), t0, from_store)
 
     todo = [n for n in SINGLE_STAGES if n not in done]
     goals = {n: Goal("single", index=i) for i, n in enumerate(SINGLE_STAGES)}
@@ -323,27 +304,57 @@ def plan(
     payoff = np.array([done[n].F for n in SINGLE_STAGES])  # row j: F at a_j^O
     utopia = np.diag(payoff).copy()
     nadir = payoff.max(axis=0)
-    rho = problem.planning.rho
     for name, weights in (("sis", SIS_WEIGHTS), ("cop", COP_WEIGHTS)):
         if name in stages and name not in done:
-            caps = None
-            if name == "cop" and problem.planning.cop_mode == "constrained":
-                cu, ce = improvement_caps(
-                    init.F, utopia, nadir, problem.planning.rho_normalised, problem.planning.filter_min_improvement
-                )
-                caps = (float(cu), float(ce))
-            goal = Goal(
-                "tchebycheff",
-                weights=weights,
-                utopia=tuple(utopia),
-                nadir=tuple(nadir),
-                rho=rho,
-                normalised=problem.planning.rho_normalised,
-                caps=caps,
-            )
+            goal = _utility_goal(problem, name, weights, init.F, utopia, nadir)
             finish(run_stage(pd, name, goal, z_init, limits, progress, cancel))
 
-    result = PlanResult(
+    result = _plan_result(problem, key, done, utopia, nadir, payoff, t0, from_store)
+    if "cop" in done:
+        cop = done["cop"]
+        if not cop.filtered:
+            cop = posterior_filter(result, cop)
+            done["cop"] = cop
+            if store is not None and cop.result.status != "cancelled":
+                store.put_stage(key, "cop", cop.to_payload())
+        result.cop_accepted = cop.accepted
+    return result
+
+
+def _stored_stages(store, key: str, pd: dict, stages: tuple[str, ...]) -> tuple[dict[str, StageResult], list[str]]:
+    """(stages already in ``store`` (cancelled ones are redone), their names); registers the problem."""
+    done: dict[str, StageResult] = {}
+    from_store: list[str] = []
+    if store is not None:
+        store.put_problem(key, pd)
+        for name in stages:
+            payload = store.get_stage(key, name)
+            if payload is not None and payload["result"]["status"] != "cancelled":
+                done[name] = StageResult.from_payload(payload)
+                from_store.append(name)
+    return done, from_store
+
+
+def _utility_goal(problem: Preset, name: str, weights, init_F, utopia, nadir) -> Goal:
+    """The Tchebycheff goal of SIS or COP (``constrained`` COP: the filter's conditions as caps)."""
+    planning = problem.planning
+    caps = None
+    if name == "cop" and planning.cop_mode == "constrained":
+        cu, ce = improvement_caps(init_F, utopia, nadir, planning.rho_normalised, planning.filter_min_improvement)
+        caps = (float(cu), float(ce))
+    return Goal(
+        "tchebycheff",
+        weights=weights,
+        utopia=tuple(utopia),
+        nadir=tuple(nadir),
+        rho=planning.rho,
+        normalised=planning.rho_normalised,
+        caps=caps,
+    )
+
+
+def _plan_result(problem: Preset, key: str, done, utopia, nadir, payoff, t0: float, from_store) -> PlanResult:
+    return PlanResult(
         preset=problem,
         problem_key=key,
         target=problem.trajectory.resolved_target(),
@@ -355,15 +366,6 @@ def plan(
         wall_time_s=time.perf_counter() - t0,
         from_store=from_store,
     )
-    if "cop" in done:
-        cop = done["cop"]
-        if not cop.filtered:
-            cop = posterior_filter(result, cop)
-            done["cop"] = cop
-            if store is not None and cop.result.status != "cancelled":
-                store.put_stage(key, "cop", cop.to_payload())
-        result.cop_accepted = cop.accepted
-    return result
 
 
 def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
