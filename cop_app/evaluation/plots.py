@@ -585,79 +585,22 @@ def pareto_figure(
         raise ValueError(f"scale: unknown {scale!r}, allowed {list(PARETO_SCALES)}")
     ix, iy = _OBJECTIVE_INDEX[axes[0]], _OBJECTIVE_INDEX[axes[1]]
     transform = _pareto_transform(scale, utopia, nadir)
-    groups: dict[str, list[int]] = {}  # stage kind, or "points" for every user point -> indices
-    for i, p in enumerate(points):
-        F = np.asarray(p["F"], dtype=float)
-        if F.shape != (3,):
-            raise ValueError(f"point {p.get('label', '?')!r}: F must have shape (3,), got {F.shape}")
-        kind = str(p["kind"])
-        groups.setdefault("points" if _POINT_RE.match(kind) else kind, []).append(i)
-
+    groups = _pareto_groups(points)
     fig = go.Figure()
     # dominated points (by any other point shown, in all three objectives) are drawn hollow
     dominators = tch.dominators([p["F"] for p in points])
     hidden = 0
     order = [k for k in sort_kinds([g for g in groups if g != "points"])] + (["points"] if "points" in groups else [])
     for group in order:
-        idx = groups[group]
-        pts = [points[i] for i in idx]
-        doms = [[str(points[a]["label"]) for a in dominators[i]] for i in idx]
-        Fs = np.array([np.asarray(p["F"], dtype=float) for p in pts])
-        XY = transform(Fs)[:, [ix, iy]]
-        hidden += int(np.sum(~np.all(np.isfinite(XY), axis=1)))
-        bad = [p.get("infeasible") for p in pts]
-        colours = ["#b0b0b0" if b else kind_color(str(p["kind"])) for p, b in zip(pts, bad, strict=True)]
-        base = "circle" if group == "points" else KIND_SYMBOLS.get(group, "circle")
-        symbols = ["x-thin-open" if b else (base + "-open" if d else base) for d, b in zip(doms, bad, strict=True)]
-        hover = []
-        for p, F, d, b in zip(pts, Fs, doms, bad, strict=True):
-            h = _objective_hover(str(p["label"]), F, p.get("weights"), p.get("rho"))
-            if d:
-                h += f"<br><i>dominated by {html.escape(', '.join(d))}</i>"
-            if b:
-                h += f"<br><b>infeasible:</b> {html.escape(str(b))}"
-            hover.append(h)
-        is_points = group == "points"
-        name = "points (id)" if is_points else kind_label(group)
-        fig.add_trace(
-            go.Scatter(
-                x=XY[:, 0],
-                y=XY[:, 1],
-                mode="markers+text" if is_points else "markers",
-                name=name,
-                text=[str(p.get("id", "")) for p in pts] if is_points else None,
-                textposition="top center",
-                textfont={"size": 10, "color": colours},
-                marker={
-                    "color": colours,
-                    "size": 10 if is_points else 13,
-                    "symbol": symbols,
-                    "line": {"color": colours, "width": 1.5},
-                },
-                customdata=[int(p["id"]) if p.get("id") is not None else None for p in pts],
-                hovertext=hover,
-                hoverinfo="text",
-            )
-        )
+        trace, n_hidden = _pareto_group_trace(group, groups[group], points, dominators, transform, ix, iy)
+        fig.add_trace(trace)
+        hidden += n_hidden
     for ref, label, symbol in (
         (utopia, "utopia (best of each objective)", "star"),
         (nadir, "nadir (worst of the single-objective optima)", "x"),
     ):
-        if ref is None:
-            continue
-        F = np.asarray(ref, dtype=float).ravel()
-        XY = transform(F[None, :])[0]
-        fig.add_trace(
-            go.Scatter(
-                x=[XY[ix]],
-                y=[XY[iy]],
-                mode="markers",
-                name=label.split(" (")[0],
-                marker={"symbol": symbol + "-open", "size": 15, "color": "black", "line": {"width": 2}},
-                hovertext=[_objective_hover(label, F)],
-                hoverinfo="text",
-            )
-        )
+        if ref is not None:
+            fig.add_trace(_reference_trace(np.asarray(ref, dtype=float).ravel(), label, symbol, transform, ix, iy))
     titles = {"linear": AXIS_TITLES, "log": LOG_AXIS_TITLES, "normalised": NORMALISED_AXIS_TITLES}[scale]
     axis_type = "log" if scale == "log" else "linear"
     fig.update_xaxes(title_text=titles[axes[0]], type=axis_type, exponentformat="power")
@@ -687,6 +630,73 @@ def pareto_figure(
         legend={"font": {"size": 11}, "itemwidth": 30, "tracegroupgap": 2},
     )
     return fig
+
+
+def _pareto_groups(points: Sequence[Mapping]) -> dict[str, list[int]]:
+    """Stage kind (or ``"points"`` for every user point) -> indices of its points; checks each ``F``."""
+    groups: dict[str, list[int]] = {}
+    for i, p in enumerate(points):
+        F = np.asarray(p["F"], dtype=float)
+        if F.shape != (3,):
+            raise ValueError(f"point {p.get('label', '?')!r}: F must have shape (3,), got {F.shape}")
+        kind = str(p["kind"])
+        groups.setdefault("points" if _POINT_RE.match(kind) else kind, []).append(i)
+    return groups
+
+
+def _pareto_group_trace(group: str, idx: list[int], points, dominators, transform, ix: int, iy: int):
+    """(the marker trace of one group of :func:`pareto_figure`, how many of its points cannot be drawn)."""
+    pts = [points[i] for i in idx]
+    doms = [[str(points[a]["label"]) for a in dominators[i]] for i in idx]
+    Fs = np.array([np.asarray(p["F"], dtype=float) for p in pts])
+    XY = transform(Fs)[:, [ix, iy]]
+    hidden = int(np.sum(~np.all(np.isfinite(XY), axis=1)))
+    bad = [p.get("infeasible") for p in pts]
+    colours = ["#b0b0b0" if b else kind_color(str(p["kind"])) for p, b in zip(pts, bad, strict=True)]
+    base = "circle" if group == "points" else KIND_SYMBOLS.get(group, "circle")
+    symbols = ["x-thin-open" if b else (base + "-open" if d else base) for d, b in zip(doms, bad, strict=True)]
+    hover = []
+    for p, F, d, b in zip(pts, Fs, doms, bad, strict=True):
+        h = _objective_hover(str(p["label"]), F, p.get("weights"), p.get("rho"))
+        if d:
+            h += f"<br><i>dominated by {html.escape(', '.join(d))}</i>"
+        if b:
+            h += f"<br><b>infeasible:</b> {html.escape(str(b))}"
+        hover.append(h)
+    is_points = group == "points"
+    trace = go.Scatter(
+        x=XY[:, 0],
+        y=XY[:, 1],
+        mode="markers+text" if is_points else "markers",
+        name="points (id)" if is_points else kind_label(group),
+        text=[str(p.get("id", "")) for p in pts] if is_points else None,
+        textposition="top center",
+        textfont={"size": 10, "color": colours},
+        marker={
+            "color": colours,
+            "size": 10 if is_points else 13,
+            "symbol": symbols,
+            "line": {"color": colours, "width": 1.5},
+        },
+        customdata=[int(p["id"]) if p.get("id") is not None else None for p in pts],
+        hovertext=hover,
+        hoverinfo="text",
+    )
+    return trace, hidden
+
+
+def _reference_trace(F: np.ndarray, label: str, symbol: str, transform, ix: int, iy: int) -> go.Scatter:
+    """The utopia or nadir marker of :func:`pareto_figure`."""
+    XY = transform(F[None, :])[0]
+    return go.Scatter(
+        x=[XY[ix]],
+        y=[XY[iy]],
+        mode="markers",
+        name=label.split(" (")[0],
+        marker={"symbol": symbol + "-open", "size": 15, "color": "black", "line": {"width": 2}},
+        hovertext=[_objective_hover(label, F)],
+        hoverinfo="text",
+    )
 
 
 def timeseries_figure(t: np.ndarray, series: Mapping[str, np.ndarray], title: str, yaxis: str) -> go.Figure:
