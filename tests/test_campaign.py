@@ -31,7 +31,8 @@ import pytest
 
 from cop_app.config import PresetError, load_preset
 from cop_app.core.flight import get_flight
-from cop_app.evaluation import campaign, report
+from cop_app.evaluation import campaign
+from cop_app.evaluation import findings as fnd
 from cop_app.evaluation import monte_carlo as evaluation
 from cop_app.io.store import ResultStore
 from cop_app.planning import pipeline
@@ -198,7 +199,7 @@ def test_u_sis_and_convergence_histories_are_consistent(pool_campaign) -> None:
     for e in result.entries:
         for name, st in e.stages.items():
             assert e.u_sis(st.F) == pytest.approx(e.plan_u_sis[name], rel=1e-12)  # the filter's measure
-        hist = report.convergence_histories([e])
+        hist = fnd.convergence_histories([e])
         # with rho = 1e-4 the SIS run's own utility is U_SIS: its history must come back unchanged
         np.testing.assert_allclose(hist["sis"][0]["sis"], e.stages["sis"].result.history["U"], rtol=1e-12)
         np.testing.assert_array_equal(hist["e2log"][0]["e2log"], e.stages["e2log"].result.history["F_E2LOG"])
@@ -233,13 +234,13 @@ def test_two_targets_of_one_campaign_get_different_initial_trajectories(pool_cam
 
 def test_rejected_cop_is_reported_beside_the_accepted(pool_campaign) -> None:
     result, _ = pool_campaign
-    stats = report.statistics(result.entries)
+    stats = fnd.statistics(result.entries)
     accepted = [e for e in result.entries if e.cop_accepted]
     assert stats["targets"]["cop"] == len(accepted)
     for lv in stats["levels"]:
         pooled = np.concatenate([e.tracking_errors("cop", lv) for e in accepted]) if accepted else np.zeros(0)
-        np.testing.assert_array_equal(report.pooled_tracking(result.entries, "cop", lv), pooled)
-    rows = report.per_target_rows(result.entries)
+        np.testing.assert_array_equal(fnd.pooled_tracking(result.entries, "cop", lv), pooled)
+    rows = fnd.per_target_rows(result.entries)
     for e, r in zip(result.entries, rows, strict=True):
         assert r["cop_accepted"] == e.cop_accepted
         d = e.distance["cop"]
@@ -266,7 +267,7 @@ def test_campaign_command_sets_the_optimizer_and_the_cop_mode(
     def fake_run(preset, **kw):
         seen.update(preset=preset, **kw)
         return campaign.CampaignResult(
-            preset, np.zeros((0, 4)), 0, 0, None, [], [], report.findings([]), 0.0, {"report": tmp_path}, "complete"
+            preset, np.zeros((0, 4)), 0, 0, None, [], [], fnd.findings([]), 0.0, {"report": tmp_path}, "complete"
         )
 
     monkeypatch.setattr(campaign.cli, "run_campaign", fake_run)  # where the command looks it up
@@ -333,11 +334,11 @@ def test_results_json_and_csv_tables(pool_campaign, preset) -> None:
 def test_findings_are_computed_from_the_numbers(pool_campaign) -> None:
     result, _ = pool_campaign
     entries = result.entries
-    stats = report.statistics(entries)
-    f = {x.id: x for x in report.findings(entries)}
+    stats = fnd.statistics(entries)
+    f = {x.id: x for x in fnd.findings(entries)}
     # F2 by hand from the pooled flights
     for lv in stats["levels"]:
-        med = {k: np.nanmedian(report.pooled_tracking(entries, k, lv)) for k in ("sis", "cop", "e2log")}
+        med = {k: np.nanmedian(fnd.pooled_tracking(entries, k, lv)) for k in ("sis", "cop", "e2log")}
         assert f["F2"].numbers[f"{lv:g}"]["sis"] == pytest.approx(med["sis"])
     holds = all(
         f["F2"].numbers[f"{lv:g}"]["sis"] < f["F2"].numbers[f"{lv:g}"]["cop"] < f["F2"].numbers[f"{lv:g}"]["e2log"]
@@ -347,7 +348,7 @@ def test_findings_are_computed_from_the_numbers(pool_campaign) -> None:
     assert f["F4"].numbers["accepted"] == sum(e.cop_accepted for e in entries)
     n_raise = sum(e.stages["sis"].F[2] > e.stages["init"].F[2] for e in entries)
     assert f["F1"].numbers["sis_raises_e2log"] == n_raise
-    assert report.findings([])[0].reproduced is False
+    assert fnd.findings([])[0].reproduced is False
 
 
 def test_a_failing_target_is_reported_not_raised(pool_campaign, preset, tmp_path, monkeypatch) -> None:

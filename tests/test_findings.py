@@ -13,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from cop_app.evaluation import report
+from cop_app.evaluation import claims, report
+from cop_app.evaluation import findings as fnd
 from cop_app.evaluation.campaign import CampaignEntry
 from cop_app.planning.optimize import OptimizationResult
 from cop_app.planning.pipeline import StageResult
@@ -89,7 +90,7 @@ def entry(
 def test_bootstrap_interval_of_a_mean_matches_the_normal_theory_interval() -> None:
     rng = np.random.default_rng(1)
     x = rng.normal(5.0, 2.0, 400)
-    lo, hi, undefined = report.bootstrap_interval(x.size, lambda i: float(np.mean(x[i])), n_resamples=4000)
+    lo, hi, undefined = claims.bootstrap_interval(x.size, lambda i: float(np.mean(x[i])), n_resamples=4000)
     half = 1.959964 * x.std(ddof=1) / math.sqrt(x.size)
     assert undefined == 0.0
     assert lo == pytest.approx(x.mean() - half, abs=0.1 * half)
@@ -101,7 +102,7 @@ def test_bootstrap_interval_covers_a_known_mean_about_95_percent_of_the_time() -
     hits, reps = 0, 120
     for r in range(reps):
         x = rng.exponential(1.0, 40)  # true mean 1, skewed
-        lo, hi, _ = report.bootstrap_interval(x.size, lambda i, x=x: float(np.mean(x[i])), n_resamples=999, seed=r)
+        lo, hi, _ = claims.bootstrap_interval(x.size, lambda i, x=x: float(np.mean(x[i])), n_resamples=999, seed=r)
         hits += lo <= 1.0 <= hi
     # the percentile interval under-covers a little for skewed data at n = 40 (nominal 0.95)
     assert 0.84 <= hits / reps <= 0.99, hits / reps
@@ -109,14 +110,14 @@ def test_bootstrap_interval_covers_a_known_mean_about_95_percent_of_the_time() -
 
 def test_bootstrap_of_a_fraction_is_the_binomial_spread() -> None:
     flags = np.array([True] * 14 + [False] * 6)
-    lo, hi, _ = report.bootstrap_interval(20, lambda i: float(np.mean(flags[i])), n_resamples=4000)
+    lo, hi, _ = claims.bootstrap_interval(20, lambda i: float(np.mean(flags[i])), n_resamples=4000)
     half = 1.959964 * math.sqrt(0.7 * 0.3 / 20)  # normal approximation of the binomial, ±0.20
     assert lo == pytest.approx(0.7 - half, abs=0.06) and hi == pytest.approx(0.7 + half, abs=0.06)
 
 
 def test_bootstrap_is_undefined_when_many_resamples_have_no_data() -> None:
     has = np.array([True] + [False] * 19)  # one target with data: most resamples miss it
-    lo, hi, undefined = report.bootstrap_interval(20, lambda i: 1.0 if has[i].any() else math.nan)
+    lo, hi, undefined = claims.bootstrap_interval(20, lambda i: 1.0 if has[i].any() else math.nan)
     assert math.isnan(lo) and math.isnan(hi) and 0.2 < undefined < 0.5  # (19/20)^20 = 0.36
 
 
@@ -130,39 +131,39 @@ def test_bootstrap_leaves_out_a_few_undefined_resamples() -> None:
         sel = i[has[i]]
         return float(np.mean(x[sel])) if sel.size else math.nan
 
-    lo, hi, undefined = report.bootstrap_interval(20, mean_with_data, n_resamples=4000)
+    lo, hi, undefined = claims.bootstrap_interval(20, mean_with_data, n_resamples=4000)
     assert undefined < 0.01 and lo < np.mean(x[has]) < hi
     half = 1.959964 * x[has].std(ddof=1) / math.sqrt(8)
     assert hi - lo == pytest.approx(2 * half, rel=0.35)  # the resampled count of data targets adds spread
 
 
 def test_decide_and_combine_follow_the_stated_rule() -> None:
-    assert report.decide(0.7, 0.55, 0.85, 0.5) == "holds"
-    assert report.decide(0.3, 0.1, 0.5, 0.5) == "fails"  # at the threshold counts as failing
-    assert report.decide(0.6, 0.4, 0.8, 0.5) == "inconclusive"
-    assert report.decide(0.6, math.nan, math.nan, 0.5) == "inconclusive"
-    assert report.decide(math.nan, math.nan, math.nan, 0.5) == "not measurable"
-    assert report.combine_outcomes(["holds", "holds"]) == "reproduced"
-    assert report.combine_outcomes(["holds", "inconclusive"]) == "inconclusive"
-    assert report.combine_outcomes(["inconclusive", "fails"]) == "not reproduced"
-    assert report.combine_outcomes(["holds", "not measurable"]) == "not measurable"
+    assert claims.decide(0.7, 0.55, 0.85, 0.5) == "holds"
+    assert claims.decide(0.3, 0.1, 0.5, 0.5) == "fails"  # at the threshold counts as failing
+    assert claims.decide(0.6, 0.4, 0.8, 0.5) == "inconclusive"
+    assert claims.decide(0.6, math.nan, math.nan, 0.5) == "inconclusive"
+    assert claims.decide(math.nan, math.nan, math.nan, 0.5) == "not measurable"
+    assert claims.combine_outcomes(["holds", "holds"]) == "reproduced"
+    assert claims.combine_outcomes(["holds", "inconclusive"]) == "inconclusive"
+    assert claims.combine_outcomes(["inconclusive", "fails"]) == "not reproduced"
+    assert claims.combine_outcomes(["holds", "not measurable"]) == "not measurable"
 
 
 # ------------------------------------------------------------------------------------- accepted COP only
 def test_a_rejected_cop_never_enters_the_cop_statistics() -> None:
     # accepted a_COP track at 20 mm, the rejected one at 5 m: any leak moves COP's median or IQR
     entries = [entry(i, accepted=True) for i in range(5)] + [entry(5, accepted=False, cop_error=5.0)]
-    stats = report.statistics(entries)
-    assert stats["targets"]["cop"] == 5 and stats["targets"][report.COP_REJECTED] == 1
+    stats = fnd.statistics(entries)
+    assert stats["targets"]["cop"] == 5 and stats["targets"][fnd.COP_REJECTED] == 1
     for lv in LEVELS:
         q = stats["tracking"]["cop"][f"{lv:g}"]
         assert q["median"] == pytest.approx(0.02 * (1 + lv)) and q["iqr"] == pytest.approx(0.0, abs=1e-15)
         assert q["n"] == 5 * 5  # five targets of five flights
-        rej = stats["tracking"][report.COP_REJECTED][f"{lv:g}"]
+        rej = stats["tracking"][fnd.COP_REJECTED][f"{lv:g}"]
         assert rej["median"] == pytest.approx(5.0 * (1 + lv)) and rej["n"] == 5
-        assert np.all(report.pooled_tracking(entries, "cop", lv) < 1.0)
-    assert report.pooled_estimation(entries, "cop").shape == (5 * 4, 2)
-    f = {x.id: x for x in report.findings(entries)}
+        assert np.all(fnd.pooled_tracking(entries, "cop", lv) < 1.0)
+    assert fnd.pooled_estimation(entries, "cop").shape == (5 * 4, 2)
+    f = {x.id: x for x in fnd.findings(entries)}
     assert f["F2"].numbers["0.01"]["cop"] == pytest.approx(0.0202)
     assert "rejected for 1" in f["F2"].statement
     # F5's spread uses the accepted COP median (20.2 mm), not one polluted by the 5 m flights
@@ -172,8 +173,8 @@ def test_a_rejected_cop_never_enters_the_cop_statistics() -> None:
 
 def test_no_accepted_cop_makes_the_cop_findings_not_measurable() -> None:
     entries = [entry(i, accepted=False) for i in range(4)]
-    f = {x.id: x for x in report.findings(entries)}
-    assert report.statistics(entries)["targets"]["cop"] == 0
+    f = {x.id: x for x in fnd.findings(entries)}
+    assert fnd.statistics(entries)["targets"]["cop"] == 0
     assert f["F2"].verdict == "not measurable" and not f["F2"].reproduced
     assert f["F3"].verdict == "not measurable"
     assert f["F4"].verdict == "not reproduced" and f["F4"].numbers["accepted"] == 0
@@ -188,14 +189,14 @@ def test_findings_verdicts_on_a_clear_synthetic_campaign() -> None:
             for t in ev["tracking"].values():
                 t["errors"] = (np.asarray(t["errors"]) * rng.uniform(0.9, 1.1, len(t["errors"]))).tolist()
         entries.append(e)
-    f = {x.id: x for x in report.findings(entries)}
+    f = {x.id: x for x in fnd.findings(entries)}
     assert f["F1"].verdict == "reproduced"  # SIS raises F_E2LOG (-1.5 > -2) and E2LOG raises U_SIS everywhere
     assert f["F2"].verdict == "reproduced"  # 3 < 20 < 100 mm, far apart
     assert f["F4"].verdict == "reproduced" and f["F4"].claims[0].low > 0.5
     assert all(c.outcome == "holds" for c in f["F3"].claims)  # every adjacent ratio 1.125-1.6 > 1.05
     assert f["F3"].verdict == "reproduced"
     for x in f.values():
-        assert x.rule == report.RULES[x.id] and x.claims
+        assert x.rule == fnd.RULES[x.id] and x.claims
 
 
 def test_f3_counts_a_difference_within_the_tolerance_as_no_ordering() -> None:
@@ -206,14 +207,14 @@ def test_f3_counts_a_difference_within_the_tolerance_as_no_ordering() -> None:
     for i in range(12):
         e = entry(i, std={k: tuple(np.asarray(v) * rng.uniform(0.995, 1.005)) for k, v in close.items()})
         entries.append(e)
-    f3 = {c.name: c for c in report.findings(entries)[2].claims}
+    f3 = {c.name: c for c in fnd.findings(entries)[2].claims}
     assert f3["kf COP/E2LOG − 1"].outcome == "fails"  # 1 % < 5 %: not an ordering
     assert f3["km COP/E2LOG − 1"].outcome == "holds"  # 25 %
-    assert report.findings(entries)[2].verdict == "not reproduced"
+    assert fnd.findings(entries)[2].verdict == "not reproduced"
 
 
 def test_per_target_rows_give_the_cop_change_and_distance() -> None:
-    rows = report.per_target_rows([entry(0), entry(1, accepted=False)])
+    rows = fnd.per_target_rows([entry(0), entry(1, accepted=False)])
     r = rows[0]
     e = entry(0)
     u_init, u_cop = e.u_sis(e.stages["init"].F), e.u_sis(e.stages["cop"].F)

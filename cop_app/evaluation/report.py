@@ -1,8 +1,8 @@
 r"""The campaign's self-contained HTML report (paper Sec. IV): setup, findings F1-F5 with their rules and
 intervals, the statistics tables, the per-target table and the figures (Figs. 3-5, the Pareto points).
 
-The findings and statistics it shows are :mod:`cop_app.evaluation.findings`; their names are
-re-exported here for callers that read a campaign through this module.
+The findings and statistics it shows are :mod:`cop_app.evaluation.findings`, their verdicts
+:mod:`cop_app.evaluation.claims`.
 """
 
 from __future__ import annotations
@@ -21,17 +21,10 @@ from cop_app.evaluation.claims import (
     CONFIDENCE,
     N_RESAMPLES,
     VERDICT_RULE,
-    Claim,
-    Finding,
-    bootstrap_interval,
-    combine_outcomes,
-    decide,
 )
 from cop_app.evaluation.findings import (
-    CLAIMS,
     COP_REJECTED,
     PAPER_KINDS,
-    RULES,
     convergence_histories,
     findings,
     fmt_value,
@@ -43,29 +36,9 @@ from cop_app.evaluation.findings import (
     pooled_estimation,
     pooled_tracking,
     statistics,
-    u_sis_history,
 )
 
-__all__ = [
-    "CLAIMS",
-    "COP_REJECTED",
-    "RULES",
-    "Claim",
-    "Finding",
-    "bootstrap_interval",
-    "build_report",
-    "combine_outcomes",
-    "convergence_histories",
-    "decide",
-    "findings",
-    "kind_label",
-    "pareto_points",
-    "per_target_rows",
-    "pooled_estimation",
-    "pooled_tracking",
-    "statistics",
-    "u_sis_history",
-]
+__all__ = ["build_report"]
 
 if TYPE_CHECKING:
     from cop_app.evaluation.campaign.results import CampaignEntry, CampaignResult
