@@ -22,7 +22,7 @@ evaluations.
 (:func:`evaluation_key`), is loaded, not recomputed; a target killed mid-way left nothing and is computed
 again. Stages already in the store (e.g. planned in the app) are handed to the task and not re-optimised.
 
-**Statistics** (see :mod:`cop_app.evaluation.report`) pool all flights (runs) of all targets per kind, as the
+**Statistics** (see :mod:`cop_app.evaluation.findings`) pool all flights (runs) of all targets per kind, as the
 paper's box plots do. Diverged flights and failed EKF runs are NaN, counted and left out of the medians.
 
 Outputs in ``out_dir``: ``report.html``, ``results.json`` (setup, findings, per-target numbers),
@@ -39,7 +39,7 @@ same target planned in the app).
 
 **COP kinds.** Statistics of COP use the targets whose a_COP the posterior filter accepted; the rejected
 a_COP are evaluated too and reported beside them as ``cop_rejected`` ("COP (rejected)"), with their
-count, never in COP's numbers (:mod:`cop_app.evaluation.report`). Per target the results give how far each stage's
+count, never in COP's numbers (:mod:`cop_app.evaluation.findings`). Per target the results give how far each stage's
 point is from a_INIT (:func:`distance_from_init`).
 
 Modules: :mod:`.targets` (targets and keys), :mod:`.results` (result objects), :mod:`.task` (one target's
