@@ -442,8 +442,8 @@ def test_the_scipy_flight_of_a_time_scaled_export_is_the_rk4_flight_at_scale_one
     preset, z, start, target = problem
     structure = FlightStructure(preset)
     t = np.arange(0, 301) * 0.02
-    rk4, u_rk4, _ = export._flight_rk4(preset, structure, z, start, target, t)
-    scipy_states, u_scipy, source = export._flight_scipy(preset, structure.curve(z, start, target), start, t)
+    rk4, u_rk4, _ = export.trajectory._flight_rk4(preset, structure, z, start, target, t)
+    scipy_states, u_scipy, source = export.trajectory._flight_scipy(preset, structure.curve(z, start, target), start, t)
     assert "DOP853" in source
     np.testing.assert_allclose(scipy_states[:, 0:3], rk4[:, 0:3], rtol=0, atol=5e-5)
     np.testing.assert_allclose(u_scipy, u_rk4.T if u_rk4.shape[0] == 4 else u_rk4, rtol=2e-3)
