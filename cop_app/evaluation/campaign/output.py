@@ -28,43 +28,7 @@ def _nanmedian(x) -> float:
 
 def results_payload(result: CampaignResult) -> dict:
     """The content of ``results.json``: setup, findings and the per-target numbers."""
-    entries = []
-    for e in result.entries:
-        entries.append(
-            {
-                "index": e.index,
-                "target": e.target.tolist(),
-                "problem_key": e.problem_key,
-                "source": e.source,
-                "stages_from_store": e.stages_from_store,
-                "statuses": {n: st.result.status for n, st in e.stages.items()},
-                "evaluations": {n: int(st.result.evaluations) for n, st in e.stages.items()},
-                "F": {n: np.asarray(st.F, float).tolist() for n, st in e.stages.items()},
-                "U_SIS": {n: e.u_sis(st.F) for n, st in e.stages.items()},
-                "utopia": e.utopia.tolist(),
-                "nadir": e.nadir.tolist(),
-                "payoff": e.payoff.tolist(),
-                "cop_accepted": e.cop_accepted,
-                "init_seed": e.init_seed,
-                "distance_from_init": e.distance,
-                "stage_messages": {n: st.result.message for n, st in e.stages.items()},
-                "tracking_median_m": {
-                    k: {f"{lv:g}": _nanmedian(e.tracking_errors(k, lv)) for lv in e.levels} for k in e.evaluations
-                },
-                "tracking_diverged": {
-                    k: {f"{lv:g}": int(np.sum(~np.isfinite(e.tracking_errors(k, lv)))) for lv in e.levels}
-                    for k in e.evaluations
-                },
-                "estimation_median_rel_std": {
-                    k: [_nanmedian(e.estimation_std(k)[:, j]) for j in range(2)] for k in e.evaluations
-                },
-                "estimation_median_abs_rel_err": {
-                    k: [_nanmedian(np.abs(e.estimation_error(k)[:, j])) for j in range(2)] for k in e.evaluations
-                },
-                "estimation_status": {k: e.evaluations[k]["estimation"]["status"] for k in e.evaluations},
-                "wall_time_s": {"plan": e.plan_wall_time_s, "evaluation": e.eval_wall_time_s, "total": e.wall_time_s},
-            }
-        )
+    entries = [_entry_payload(e) for e in result.entries]
     return {
         "preset": result.preset.name,
         "preset_dict": result.preset.to_dict(),
@@ -85,6 +49,43 @@ def results_payload(result: CampaignResult) -> dict:
         "statistics": findings.statistics(result.entries),
         "per_target": findings.per_target_rows(result.entries),
         "entries": entries,
+    }
+
+
+def _entry_payload(e: CampaignEntry) -> dict:
+    """One target's numbers in ``results.json``: stages, objective values, medians, statuses, times."""
+    return {
+        "index": e.index,
+        "target": e.target.tolist(),
+        "problem_key": e.problem_key,
+        "source": e.source,
+        "stages_from_store": e.stages_from_store,
+        "statuses": {n: st.result.status for n, st in e.stages.items()},
+        "evaluations": {n: int(st.result.evaluations) for n, st in e.stages.items()},
+        "F": {n: np.asarray(st.F, float).tolist() for n, st in e.stages.items()},
+        "U_SIS": {n: e.u_sis(st.F) for n, st in e.stages.items()},
+        "utopia": e.utopia.tolist(),
+        "nadir": e.nadir.tolist(),
+        "payoff": e.payoff.tolist(),
+        "cop_accepted": e.cop_accepted,
+        "init_seed": e.init_seed,
+        "distance_from_init": e.distance,
+        "stage_messages": {n: st.result.message for n, st in e.stages.items()},
+        "tracking_median_m": {
+            k: {f"{lv:g}": _nanmedian(e.tracking_errors(k, lv)) for lv in e.levels} for k in e.evaluations
+        },
+        "tracking_diverged": {
+            k: {f"{lv:g}": int(np.sum(~np.isfinite(e.tracking_errors(k, lv)))) for lv in e.levels}
+            for k in e.evaluations
+        },
+        "estimation_median_rel_std": {
+            k: [_nanmedian(e.estimation_std(k)[:, j]) for j in range(2)] for k in e.evaluations
+        },
+        "estimation_median_abs_rel_err": {
+            k: [_nanmedian(np.abs(e.estimation_error(k)[:, j])) for j in range(2)] for k in e.evaluations
+        },
+        "estimation_status": {k: e.evaluations[k]["estimation"]["status"] for k in e.evaluations},
+        "wall_time_s": {"plan": e.plan_wall_time_s, "evaluation": e.eval_wall_time_s, "total": e.wall_time_s},
     }
 
 

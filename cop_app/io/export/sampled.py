@@ -56,10 +56,6 @@ def _metadata(
         if options.yaw == "unwrapped" or fmt == "poly"
         else "wrapped to (-pi, pi] in yaw_d_rad (the rate and acceleration columns are the continuous curve's)"
     )
-    quat_text = {
-        "wxyz": "qw qx qy qz, Hamilton, scalar first, body->world (v_world = R(q) v_body)",
-        "xyzw": "qx qy qz qw, Hamilton, scalar last (ROS order), body->world (v_world = R(q) v_body)",
-    }[options.quaternion]
     tracking = np.linalg.norm(traj.flight_states[:, 0:3] - traj.reference[:, 0:3], axis=1)
     meta: dict[str, Any] = {
         "format": SAMPLED_FORMAT if fmt == "csv" else "crazyswarm-piecewise-polynomial (uav_trajectories)",
@@ -94,32 +90,41 @@ def _metadata(
         "measured_envelope": dict(envelope) if envelope else None,
         "feasibility": report.to_dict(),
     }
-    if fmt == "csv":
-        meta.update(
-            {
-                "rate_hz": options.rate_hz,
-                "samples": int(traj.t_s.size),
-                "columns": list(columns or ()),
-                "flight": traj.flight_source,
-                "flatness": (
-                    "q*_d, w*_d_rad_s, thrust_d_n: attitude, body rates and collective thrust of the reference by "
-                    "differential flatness (the Lee controller's desired attitude at zero error)"
-                ),
-                "quaternion": f"{quat_text}; flight: max | |q| - 1 | = {traj.quat_norm_error:.1e}",
-                "angular_velocity": "w* in the body frame, rad/s",
-                "rotors": f"rotor speeds in rev/s, sign(u) sqrt(|u|) of the squared speeds u; layout {_layout_text(v.layout)}",
-                "units": "s, m, m/s, m/s^2, m/s^3, rad, rad/s, rad/s^2, N, rev/s (suffixes of the column names)",
-            }
-        )
-    else:
-        meta.update(
-            {
-                "columns": list(POLY_CSV_HEADER),
-                "coefficients": "per piece: duration [s], then x, y, z, yaw coefficients of tau^0..tau^7 in local time",
-                "pieces_note": pieces_note or "",
-            }
-        )
+    meta.update(_csv_metadata(traj, options, columns, v.layout) if fmt == "csv" else _poly_metadata(pieces_note))
     return meta
+
+
+def _csv_metadata(
+    traj: ExportedTrajectory, options: ExportOptions, columns: tuple[str, ...] | None, layout: str
+) -> dict:
+    """The sampled CSV's own metadata entries: rate, columns, flight source, conventions and units."""
+    quat_text = {
+        "wxyz": "qw qx qy qz, Hamilton, scalar first, body->world (v_world = R(q) v_body)",
+        "xyzw": "qx qy qz qw, Hamilton, scalar last (ROS order), body->world (v_world = R(q) v_body)",
+    }[options.quaternion]
+    return {
+        "rate_hz": options.rate_hz,
+        "samples": int(traj.t_s.size),
+        "columns": list(columns or ()),
+        "flight": traj.flight_source,
+        "flatness": (
+            "q*_d, w*_d_rad_s, thrust_d_n: attitude, body rates and collective thrust of the reference by "
+            "differential flatness (the Lee controller's desired attitude at zero error)"
+        ),
+        "quaternion": f"{quat_text}; flight: max | |q| - 1 | = {traj.quat_norm_error:.1e}",
+        "angular_velocity": "w* in the body frame, rad/s",
+        "rotors": f"rotor speeds in rev/s, sign(u) sqrt(|u|) of the squared speeds u; layout {_layout_text(layout)}",
+        "units": "s, m, m/s, m/s^2, m/s^3, rad, rad/s, rad/s^2, N, rev/s (suffixes of the column names)",
+    }
+
+
+def _poly_metadata(pieces_note: str | None) -> dict:
+    """The polynomial CSV's own metadata entries: columns and coefficient layout."""
+    return {
+        "columns": list(POLY_CSV_HEADER),
+        "coefficients": "per piece: duration [s], then x, y, z, yaw coefficients of tau^0..tau^7 in local time",
+        "pieces_note": pieces_note or "",
+    }
 
 
 def _layout_text(layout: str) -> str:
