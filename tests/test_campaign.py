@@ -521,6 +521,7 @@ class _FlakyQueue:
 
 def test_the_progress_drain_retries_a_bounded_number_of_times_and_logs_each(monkeypatch, caplog):
     from cop_app.evaluation.campaign import progress
+    from cop_app.evaluation.campaign.results import PhaseMessage
 
     monkeypatch.setattr(progress, "DRAIN_RETRIES", 3)
     monkeypatch.setattr(progress, "DRAIN_RETRY_WAIT_S", 0.01)
@@ -535,7 +536,7 @@ def test_the_progress_drain_retries_a_bounded_number_of_times_and_logs_each(monk
 
     # a queue that recovers: the count starts again and its messages arrive
     tracker.update("stage", 0, running="queued")
-    source = _FlakyQueue(fail=3, messages=[("phase", 0, "evaluation")])
+    source = _FlakyQueue(fail=3, messages=[PhaseMessage(0, "evaluation")])
     drain = progress.Drain(source, tracker)
     deadline = time.monotonic() + 10.0
     while tracker.running.get(0) != "evaluation" and time.monotonic() < deadline:

@@ -15,6 +15,7 @@ import numpy as np
 
 from cop_app.config import Preset
 from cop_app.evaluation.campaign.progress import DirectChannel, Drain, Tracker
+from cop_app.evaluation.campaign.results import TaskMessage
 from cop_app.evaluation.campaign.targets import CampaignError
 from cop_app.evaluation.campaign.task import compute_target, init_worker
 
@@ -54,7 +55,7 @@ class _DaskChannel:
     def __setstate__(self, state: dict) -> None:
         self.name, self._queue = state["name"], None
 
-    def put(self, message) -> None:
+    def put(self, message: TaskMessage) -> None:
         if self._queue is None:
             import distributed
 

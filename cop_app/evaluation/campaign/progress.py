@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from typing import IO
 
-from cop_app.evaluation.campaign.results import CampaignProgress
+from cop_app.evaluation.campaign.results import CampaignProgress, TaskMessage
 
 log = logging.getLogger(__name__)
 
@@ -59,17 +59,12 @@ class Tracker:
                     self.running[index] = running
             self.emit(event, index)
 
-    def message(self, msg) -> None:
-        """A task's message ``("stage", i, stage, evaluation, cost)`` or ``("phase", i, text)``."""
-        if msg[0] == "stage":
-            _, i, stage, n, _cost = msg
-            text = f"{stage} done" if n < 0 else f"{stage} {n}"
-        else:
-            _, i, text = msg
+    def message(self, msg: TaskMessage) -> None:
+        """A task's :class:`StageMessage` or :class:`PhaseMessage`."""
         with self.lock:
-            if i in self.running:  # a late message of a finished task is dropped
-                self.running[i] = text
-                self.emit("stage", i)
+            if msg.index in self.running:  # a late message of a finished task is dropped
+                self.running[msg.index] = msg.text()
+                self.emit("stage", msg.index)
 
 
 class DirectChannel:
@@ -78,7 +73,7 @@ class DirectChannel:
     def __init__(self, tracker: Tracker):
         self.tracker = tracker
 
-    def put(self, msg) -> None:
+    def put(self, msg: TaskMessage) -> None:
         self.tracker.message(msg)
 
 

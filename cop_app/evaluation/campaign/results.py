@@ -89,6 +89,37 @@ class TargetFailure:
 
 
 @dataclass(frozen=True)
+class StageMessage:
+    """A task's progress inside a pipeline stage (sent from the worker to the coordinator)."""
+
+    index: int
+    """The target's index."""
+    stage: str
+    evaluation: int
+    """Objective evaluations so far; -1: the stage finished."""
+    cost: float
+    """The stage's current objective value."""
+
+    def text(self) -> str:
+        return f"{self.stage} done" if self.evaluation < 0 else f"{self.stage} {self.evaluation}"
+
+
+@dataclass(frozen=True)
+class PhaseMessage:
+    """A task entered a phase outside the pipeline (``"evaluation"``)."""
+
+    index: int
+    phase: str
+
+    def text(self) -> str:
+        return self.phase
+
+
+TaskMessage = StageMessage | PhaseMessage
+"""What a task sends on its progress channel."""
+
+
+@dataclass(frozen=True)
 class CampaignProgress:
     """A snapshot for progress displays, sent after every event."""
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from cop_app.config import preset_from_dict
 from cop_app.evaluation import monte_carlo as evaluation
+from cop_app.evaluation.campaign.results import PhaseMessage, StageMessage, TaskMessage
 from cop_app.evaluation.campaign.targets import EVALUATED_KINDS, distance_from_init, evaluation_key
 from cop_app.planning import pipeline
 
@@ -63,7 +64,8 @@ def compute_target(
         index: the target's index (only echoed in progress messages).
         known_stages: stage payloads already stored for this problem; they are not re-optimised.
         channel: an object with ``put(message)`` for progress messages
-            ``("stage", index, stage, evaluation, cost)`` / ``("phase", index, text)``; default: the
+            (:class:`~cop_app.evaluation.campaign.results.StageMessage` /
+            :class:`~cop_app.evaluation.campaign.results.PhaseMessage`); default: the
             local pool's queue, if any.
 
     Returns:
@@ -78,7 +80,7 @@ def compute_target(
     preset = preset_from_dict(preset_dict)
     last = [0.0]
 
-    def send(message) -> None:
+    def send(message: TaskMessage) -> None:
         if channel is None:
             return
         try:
@@ -90,12 +92,12 @@ def compute_target(
         now = time.monotonic()
         if evaluation_no < 0 or now - last[0] >= PROGRESS_INTERVAL_S:
             last[0] = now
-            send(("stage", int(index), stage, int(evaluation_no), float(cost)))
+            send(StageMessage(int(index), stage, int(evaluation_no), float(cost)))
 
     store = _KnownStages(known_stages) if known_stages else None
     plan = pipeline.plan(preset, target=target, store=store, progress=progress)
     t_plan = time.perf_counter() - t0
-    send(("phase", int(index), "evaluation"))
+    send(PhaseMessage(int(index), "evaluation"))
     t1 = time.perf_counter()
     evaluations = {}
     for kind in EVALUATED_KINDS:
