@@ -41,7 +41,7 @@ the U_SIS history of a run is that function applied to each evaluation's (F_Π, 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -229,6 +229,20 @@ def pareto_points(entries: Sequence[CampaignEntry]) -> list[dict]:
     return pts
 
 
+def _median_difference(
+    high: Sequence[np.ndarray | None], low: Sequence[np.ndarray | None]
+) -> Callable[[np.ndarray], float]:
+    """idx -> median of ``high`` − median of ``low`` over the targets idx (:func:`_median_of`)."""
+    return lambda idx: _median_of(high, idx) - _median_of(low, idx)
+
+
+def _median_ratio_minus_one(
+    high: Sequence[np.ndarray | None], low: Sequence[np.ndarray | None]
+) -> Callable[[np.ndarray], float]:
+    """idx -> median of ``high`` / median of ``low`` − 1 over the targets idx (:func:`_median_of`)."""
+    return lambda idx: _median_of(high, idx) / _median_of(low, idx) - 1.0
+
+
 def _median_of(parts: Sequence[np.ndarray | None], idx: np.ndarray) -> float:
     """Median of the finite values of the parts picked by idx (None parts contribute nothing)."""
     chosen = [parts[i] for i in idx if parts[i] is not None]
@@ -322,12 +336,12 @@ def _f2(entries, stats) -> Finding:
         med = {k: stats["tracking"].get(k, {}).get(key, {"median": math.nan})["median"] for k in per}
         numbers[key] = med
         c1 = make_claim(
-            f"±{lv * 100:g} % COP − SIS", n, lambda i, p=per: _median_of(p["cop"], i) - _median_of(p["sis"], i), 0.0
+            f"±{lv * 100:g} % COP − SIS", n, _median_difference(per["cop"], per["sis"]), 0.0
         )
         c2 = make_claim(
             f"±{lv * 100:g} % E2LOG − COP",
             n,
-            lambda i, p=per: _median_of(p["e2log"], i) - _median_of(p["cop"], i),
+            _median_difference(per["e2log"], per["cop"]),
             0.0,
         )
         claims += [c1, c2]
@@ -363,7 +377,7 @@ def _f3(entries, stats) -> Finding:
                 make_claim(
                     f"{p} {kind_label(b)}/{kind_label(a)} − 1",
                     n,
-                    lambda i, pa=per[a], pb=per[b]: _median_of(pb, i) / _median_of(pa, i) - 1.0,
+                    _median_ratio_minus_one(per[b], per[a]),
                     F3_REL_TOL,
                 )
             )

@@ -106,7 +106,7 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
 
 
 def _stat_tables(stats: dict) -> str:
-    rows = []
+    rows: list[tuple] = []
     for k in stats["kinds"]:
         for lv in stats["levels"]:
             q = stats["tracking"][k][f"{lv:g}"]
@@ -126,7 +126,7 @@ def _stat_tables(stats: dict) -> str:
     tracking = _table(
         ["kind", "targets", "level", "median [mm]", "q25 [mm]", "q75 [mm]", "IQR [mm]", "flights", "diverged"], rows
     )
-    rows = []
+    rows = []  # the estimation table
     for k in stats["kinds"]:
         e = stats["estimation"][k]
         rows.append(
@@ -163,7 +163,7 @@ def _target_table(result: CampaignResult) -> str:
     entries = result.entries
     levels = levels_of(entries)
     per = {r["index"]: r for r in per_target_rows(entries)}
-    rows = []
+    rows: list[tuple] = []
     for e in entries:
         r = per[e.index]
         st = e.stages
@@ -236,7 +236,7 @@ REJECTED_STYLE = {"marker": {"color": "#98df8a", "symbol": "x", "size": 4}, "fil
 def _figures(entries: Sequence[CampaignEntry]) -> list[tuple[str, go.Figure]]:
     kinds, levels = kinds_present(entries), levels_of(entries)
     name = lambda k: kind_label(k) if k == COP_REJECTED else k  # noqa: E731  (plots label the known kinds)
-    errors = {}
+    errors: dict[str, dict] = {}
     for k in kinds:
         errors[name(k)] = {}
         for lv in levels:

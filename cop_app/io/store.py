@@ -471,7 +471,7 @@ class ResultStore:
     def get_problem(self, key: str) -> dict[str, Any] | None:
         """The preset dict stored for ``key``, or ``None``."""
         rows = self._query("SELECT doc, arrays FROM problems WHERE key = ?", (key,))
-        return self._decode(*rows[0], f"problem {key!r}") if rows else None
+        return self._decode(rows[0][0], rows[0][1], f"problem {key!r}") if rows else None
 
     def list_problems(self) -> list[dict[str, Any]]:
         """All problems, oldest first, as ``{"key", "name", "created"}`` (``created``: Unix time, s)."""
@@ -499,7 +499,7 @@ class ResultStore:
             StoreError: the row exists but its payload cannot be decoded (also logged).
         """
         rows = self._query("SELECT doc, arrays FROM stages WHERE key = ? AND stage = ?", (key, stage))
-        return self._decode(*rows[0], f"stage {stage!r} of problem {key!r}") if rows else None
+        return self._decode(rows[0][0], rows[0][1], f"stage {stage!r} of problem {key!r}") if rows else None
 
     def list_stages(self, key: str) -> list[str]:
         """Names of the stages stored for ``key``, sorted."""
@@ -573,7 +573,7 @@ class ResultStore:
             StoreError: the row exists but its payload cannot be decoded (also logged).
         """
         rows = self._query("SELECT doc, arrays FROM blobs WHERE key = ? AND name = ?", (key, name))
-        return self._decode(*rows[0], f"blob {name!r} of problem {key!r}") if rows else None
+        return self._decode(rows[0][0], rows[0][1], f"blob {name!r} of problem {key!r}") if rows else None
 
     def list_blobs(self, key: str, prefix: str = "") -> list[str]:
         """Names of the blobs of ``key`` that start with ``prefix``, sorted."""

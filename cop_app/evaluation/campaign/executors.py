@@ -47,7 +47,7 @@ class _DaskChannel:
 
     def __init__(self, name: str):
         self.name = name
-        self._queue = None
+        self._queue: Any = None
 
     def __getstate__(self) -> dict:
         return {"name": self.name}

@@ -7,6 +7,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -60,7 +61,7 @@ class CampaignEntry:
     @property
     def levels(self) -> list[float]:
         """Perturbation levels evaluated (ascending)."""
-        ev = next(iter(self.evaluations.values()), {"tracking": {}})
+        ev: dict[str, Any] = next(iter(self.evaluations.values()), {"tracking": {}})
         return sorted(float(t["level"]) for t in ev["tracking"].values())
 
     def tracking_errors(self, kind: str, level: float) -> np.ndarray:

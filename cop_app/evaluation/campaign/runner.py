@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 def load_finished(store: ResultStore, key: str, ev_key: str) -> tuple[dict | None, dict[str, dict]]:
     """(blob if finished with these evaluation settings, stored stages) of one problem."""
-    stages = {}
+    stages: dict[str, dict] = {}
     for name in pipeline.STAGES:
         payload = store.get_stage(key, name)
         if payload is not None:
