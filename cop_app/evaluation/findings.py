@@ -335,9 +335,7 @@ def _f2(entries, stats) -> Finding:
         per = {k: [_target_tracking(e, k, lv) for e in entries] for k in ("sis", "cop", "e2log", "init", COP_REJECTED)}
         med = {k: stats["tracking"].get(k, {}).get(key, {"median": math.nan})["median"] for k in per}
         numbers[key] = med
-        c1 = make_claim(
-            f"±{lv * 100:g} % COP − SIS", n, _median_difference(per["cop"], per["sis"]), 0.0
-        )
+        c1 = make_claim(f"±{lv * 100:g} % COP − SIS", n, _median_difference(per["cop"], per["sis"]), 0.0)
         c2 = make_claim(
             f"±{lv * 100:g} % E2LOG − COP",
             n,
