@@ -47,6 +47,40 @@ def _axis(values: np.ndarray) -> tuple[np.ndarray, float, float]:
     return y, lo, hi
 
 
+_PALETTE = ("#440154", "#3b528b", "#21918c", "#5ec962", "#fde725")
+"""Colours of the feasible points from low to high F_E2LOG (viridis stops)."""
+
+
+def _columns(pts: Sequence[FrontPoint], F: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
+    """(label, values, display scale) of each axis: the objectives, then every finite median."""
+    columns = [(label, F[:, i], 1.0) for label, i in OBJECTIVE_AXES]
+    median_keys = sorted({k for p in pts for k, v in p.medians.items() if math.isfinite(v)})
+    for k in median_keys:
+        vals = np.asarray([p.medians.get(k, math.nan) for p in pts], float)
+        columns.append((_median_label(k), vals, 1e3 if k.startswith("tracking") else 1.0))
+    return columns
+
+
+def _line_style(selected: bool, feasible: bool, rank: float) -> dict:
+    """A polyline's style: the selection red and thick, infeasible grey dotted, else by ``rank`` in [0, 1]."""
+    if selected:
+        return {"color": SELECTED_COLOR, "width": 4}
+    if not feasible:
+        return {"color": INFEASIBLE_COLOR, "width": 1.5, "dash": "dot"}
+    return {"color": _PALETTE[min(int(rank * (len(_PALETTE) - 1) + 0.5), len(_PALETTE) - 1)], "width": 2}
+
+
+def _axis_marks(fig: go.Figure, axes) -> None:
+    """A vertical line per axis with its smallest and largest value at its ends."""
+    for k, (_, lo, hi) in enumerate(axes):
+        fig.add_shape(type="line", x0=k, x1=k, y0=0, y1=1, line={"color": "#444", "width": 1})
+        for y, value in ((0.0, lo), (1.0, hi)):
+            if math.isfinite(value):
+                fig.add_annotation(
+                    x=k, y=y, text=f"{value:.4g}", showarrow=False, xshift=-4, xanchor="right", font={"size": 9}
+                )
+
+
 def parallel_coordinates_figure(
     points: Sequence[FrontPoint], selected: str | None = None, title: str = "Computed front"
 ) -> go.Figure:
@@ -68,11 +102,7 @@ def parallel_coordinates_figure(
         fig.update_layout(title=title + ": no points yet", height=360)
         return fig
     F = np.asarray([p.F for p in pts], float)
-    columns = [(label, F[:, i], 1.0) for label, i in OBJECTIVE_AXES]
-    median_keys = sorted({k for p in pts for k, v in p.medians.items() if math.isfinite(v)})
-    for k in median_keys:
-        vals = np.asarray([p.medians.get(k, math.nan) for p in pts], float)
-        columns.append((_median_label(k), vals, 1e3 if k.startswith("tracking") else 1.0))
+    columns = _columns(pts, F)
     axes = [_axis(values * scale) for _, values, scale in columns]
     Y = np.column_stack([a[0] for a in axes])
     x = list(range(len(columns)))
@@ -80,19 +110,10 @@ def parallel_coordinates_figure(
     e = F[:, 2]
     order = np.argsort(np.argsort(np.where(feasible, e, np.inf)))
     n_ok = max(int(feasible.sum()) - 1, 1)
-    palette = ("#440154", "#3b528b", "#21918c", "#5ec962", "#fde725")
     draw_order = sorted(range(len(pts)), key=lambda i: (pts[i].name == selected, feasible[i]))
     for i in draw_order:
         p = pts[i]
-        if p.name == selected:
-            line = {"color": SELECTED_COLOR, "width": 4}
-        elif not feasible[i]:
-            line = {"color": INFEASIBLE_COLOR, "width": 1.5, "dash": "dot"}
-        else:
-            line = {
-                "color": palette[min(int(order[i] / n_ok * (len(palette) - 1) + 0.5), len(palette) - 1)],
-                "width": 2,
-            }
+        line = _line_style(p.name == selected, bool(feasible[i]), order[i] / n_ok)
         hover = [
             f"{p.name}<br>{label}: {'n/a' if not math.isfinite(v * scale) else f'{v * scale:.4g}'}"
             for (label, values, scale), v in zip(columns, [c[1][i] for c in columns], strict=True)
@@ -110,13 +131,7 @@ def parallel_coordinates_figure(
                 showlegend=False,
             )
         )
-    for k, (_, lo, hi) in enumerate(axes):
-        fig.add_shape(type="line", x0=k, x1=k, y0=0, y1=1, line={"color": "#444", "width": 1})
-        for y, value in ((0.0, lo), (1.0, hi)):
-            if math.isfinite(value):
-                fig.add_annotation(
-                    x=k, y=y, text=f"{value:.4g}", showarrow=False, xshift=-4, xanchor="right", font={"size": 9}
-                )
+    _axis_marks(fig, axes)
     if np.any(Y == NA_LEVEL):
         fig.add_annotation(x=-0.35, y=NA_LEVEL, text="n/a", showarrow=False, font={"size": 9, "color": "#888"})
     n_bad = int((~feasible).sum())
