@@ -274,6 +274,38 @@ def convergence_statistics(runs: Sequence[Mapping[str, np.ndarray]], cost: str) 
         return np.nanmean(stack, axis=0), np.nanstd(stack, axis=0)
 
 
+def _convergence_traces(kind: str, cost: str, mean: np.ndarray, std: np.ndarray, show_legend: bool):
+    """(filled 1σ band, mean line) of one recorded cost of one optimisation in :func:`convergence_figure`."""
+    it = np.arange(mean.size, dtype=float)
+    color = COST_COLORS[cost]
+    # on the log axis a band reaching zero or below is cut at a tenth of the mean
+    lower = np.where(mean - std > 0, mean - std, mean / 10.0)
+    band = go.Scatter(
+        x=np.concatenate([it, it[::-1]]),
+        y=np.concatenate([mean + std, lower[::-1]]),
+        fill="toself",
+        fillcolor=_rgba(color, 0.2),
+        line={"width": 0},
+        hoverinfo="skip",
+        showlegend=False,
+        legendgroup=cost,
+        name=f"{COST_LABELS[cost]} ±1σ",
+    )
+    line = go.Scatter(
+        x=it,
+        y=mean,
+        mode="lines",
+        line={"color": color, "width": 2},
+        name=COST_LABELS[cost],
+        legendgroup=cost,
+        showlegend=show_legend,
+        hovertemplate="iteration %{x}<br>%{y:.3g} × initial<extra>"
+        + html.escape(f"{kind_label(kind)}: {COST_LABELS[cost]}")
+        + "</extra>",
+    )
+    return band, line
+
+
 def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]]]) -> go.Figure:
     """Paper Fig. 3: normalised cost histories (mean ± 1σ over runs), one subplot per optimisation.
 
@@ -306,41 +338,9 @@ def convergence_figure(histories: Mapping[str, Sequence[Mapping[str, np.ndarray]
             mean, std = convergence_statistics(runs, cost)
             if mean.size == 0:
                 continue
-            it = np.arange(mean.size, dtype=float)
-            color = COST_COLORS[cost]
-            # on the log axis a band reaching zero or below is cut at a tenth of the mean
-            lower = np.where(mean - std > 0, mean - std, mean / 10.0)
-            fig.add_trace(
-                go.Scatter(
-                    x=np.concatenate([it, it[::-1]]),
-                    y=np.concatenate([mean + std, lower[::-1]]),
-                    fill="toself",
-                    fillcolor=_rgba(color, 0.2),
-                    line={"width": 0},
-                    hoverinfo="skip",
-                    showlegend=False,
-                    legendgroup=cost,
-                    name=f"{COST_LABELS[cost]} ±1σ",
-                ),
-                row=row,
-                col=1,
-            )
-            fig.add_trace(
-                go.Scatter(
-                    x=it,
-                    y=mean,
-                    mode="lines",
-                    line={"color": color, "width": 2},
-                    name=COST_LABELS[cost],
-                    legendgroup=cost,
-                    showlegend=cost not in shown,
-                    hovertemplate="iteration %{x}<br>%{y:.3g} × initial<extra>"
-                    + html.escape(f"{kind_label(kind)}: {COST_LABELS[cost]}")
-                    + "</extra>",
-                ),
-                row=row,
-                col=1,
-            )
+            band, line = _convergence_traces(kind, cost, mean, std, show_legend=cost not in shown)
+            fig.add_trace(band, row=row, col=1)
+            fig.add_trace(line, row=row, col=1)
             shown.add(cost)
         fig.add_hline(y=1.0, line={"dash": "dot", "color": "black", "width": 1}, row=row, col=1)
         values = [t.y for t in fig.data if t.mode == "lines" and t.xaxis == ("x" if row == 1 else f"x{row}")]
