@@ -163,45 +163,56 @@ def _target_table(result: CampaignResult) -> str:
     entries = result.entries
     levels = levels_of(entries)
     per = {r["index"]: r for r in per_target_rows(entries)}
-    rows: list[tuple] = []
-    for e in entries:
-        r = per[e.index]
-        st = e.stages
-        u = [fmt_value(e.u_sis(st[k].F), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
-        f2 = [fmt_value(float(st[k].F[2]), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
-        tr = [
-            fmt_value(r["tracking_median_m"].get(k, {}).get(f"{lv:g}", math.nan), "", 1e3, 3)
-            for lv in levels
-            for k in PAPER_KINDS
-        ]
-        km = [fmt_value(r["estimation_median_rel_std"].get(k, [math.nan, math.nan])[1]) for k in PAPER_KINDS]
-        statuses = " ".join(f"{k}: {s.result.status}" for k, s in st.items() if not s.result.ok)
-        rows.append(
-            (
-                e.index,
-                ", ".join(f"{v:.3f}" for v in e.target[:3]),
-                "–" if e.init_seed is None else e.init_seed,
-                statuses or "all feasible",
-                *u,
-                *f2,
-                "yes" if e.cop_accepted else "no",
-                _pct(r["cop_u_sis_change"]),
-                _pct(r["cop_e2log_change"]),
-                fmt_value(r["cop_scaled_distance"], "", 1.0, 3),
-                f"{r['cop_iterate']}/{r['cop_evaluations']}" if r["cop_iterate"] is not None else "–",
-                "yes" if r["sis_raised_e2log"] else "no",
-                "yes" if r["e2log_raised_u_sis"] else "no",
-                *tr,
-                *km,
-                e.source,
-                f"{e.wall_time_s:.1f}",
-            )
-        )
+    rows: list[tuple] = [_target_row(e, per[e.index], levels) for e in entries]
     width = 4 + 2 * len(PAPER_KINDS) + 7 + len(levels) * len(PAPER_KINDS) + len(PAPER_KINDS) + 2
     for f in result.failures:
         row = [f.index, ", ".join(f"{v:.3f}" for v in f.target[:3]), "–", f"failed: {f.message}"]
         rows.append((*row, *["–"] * (width - len(row) - 2), "failed", "–"))
-    header = [
+    note = (
+        "<p>COP columns show a_COP whether accepted or not (COP accepted: the posterior filter's verdict). "
+        "ΔU_SIS and ΔF_E2LOG: change against INIT relative to INIT's |value| (negative: better). "
+        "‖x_COP − x_INIT‖: distance in the optimiser's variables scaled to [0, 1] over the admissible box "
+        "(box diagonal √51 ≈ 7.1 on the paper preset); iterate: which evaluation of the COP run holds a_COP.</p>"
+    )
+    table = _table(_target_header(levels), sorted(rows, key=lambda r: r[0]), "targets")
+    return "<h2>Targets</h2>" + table + note
+
+
+def _target_row(e: CampaignEntry, r: dict, levels: Sequence[float]) -> tuple:
+    """One finished target's row of the targets table (``r``: its :func:`per_target_rows` entry)."""
+    st = e.stages
+    u = [fmt_value(e.u_sis(st[k].F), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+    f2 = [fmt_value(float(st[k].F[2]), "", 1.0, 4) if k in st else "–" for k in PAPER_KINDS]
+    tr = [
+        fmt_value(r["tracking_median_m"].get(k, {}).get(f"{lv:g}", math.nan), "", 1e3, 3)
+        for lv in levels
+        for k in PAPER_KINDS
+    ]
+    km = [fmt_value(r["estimation_median_rel_std"].get(k, [math.nan, math.nan])[1]) for k in PAPER_KINDS]
+    statuses = " ".join(f"{k}: {s.result.status}" for k, s in st.items() if not s.result.ok)
+    return (
+        e.index,
+        ", ".join(f"{v:.3f}" for v in e.target[:3]),
+        "–" if e.init_seed is None else e.init_seed,
+        statuses or "all feasible",
+        *u,
+        *f2,
+        "yes" if e.cop_accepted else "no",
+        _pct(r["cop_u_sis_change"]),
+        _pct(r["cop_e2log_change"]),
+        fmt_value(r["cop_scaled_distance"], "", 1.0, 3),
+        f"{r['cop_iterate']}/{r['cop_evaluations']}" if r["cop_iterate"] is not None else "–",
+        "yes" if r["sis_raised_e2log"] else "no",
+        "yes" if r["e2log_raised_u_sis"] else "no",
+        *tr,
+        *km,
+        e.source,
+        f"{e.wall_time_s:.1f}",
+    )
+
+
+def _target_header(levels: Sequence[float]) -> list[str]:
+    return [
         "#",
         "target x, y, z [m]",
         "INIT seed",
@@ -220,13 +231,6 @@ def _target_table(result: CampaignResult) -> str:
         "source",
         "time [s]",
     ]
-    note = (
-        "<p>COP columns show a_COP whether accepted or not (COP accepted: the posterior filter's verdict). "
-        "ΔU_SIS and ΔF_E2LOG: change against INIT relative to INIT's |value| (negative: better). "
-        "‖x_COP − x_INIT‖: distance in the optimiser's variables scaled to [0, 1] over the admissible box "
-        "(box diagonal √51 ≈ 7.1 on the paper preset); iterate: which evaluation of the COP run holds a_COP.</p>"
-    )
-    return "<h2>Targets</h2>" + _table(header, sorted(rows, key=lambda r: r[0]), "targets") + note
 
 
 REJECTED_STYLE = {"marker": {"color": "#98df8a", "symbol": "x", "size": 4}, "fillcolor": "rgba(255,255,255,0)"}
