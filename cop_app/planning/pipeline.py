@@ -39,7 +39,11 @@ from cop_app.planning.optimize import Goal, OptimizationResult, decision_bounds,
 from cop_app.vocabulary import SINGLE_STAGES, STAGE_LABELS, STAGES, Stage  # noqa: F401 (re-exported)
 
 SIS_WEIGHTS = (0.5, 0.5, 0.0)
+"""Tchebycheff weights of SIS (Π and Θ, no observability)."""
 COP_WEIGHTS = (1 / 3, 1 / 3, 1 / 3)
+"""Tchebycheff weights of COP."""
+FILTER_RHO = 1e-4
+"""ρ of U_SIS as the posterior filter measures it (w = :data:`SIS_WEIGHTS`)."""
 
 Progress = Callable[[str, int, float], None]
 """progress(stage, evaluation, cost): called after every objective evaluation."""
@@ -54,6 +58,9 @@ class StageResult:
     weights: tuple[float, ...] | None = None
     rho: float | None = None
     accepted: bool = True
+    """False when the posterior filter rejected the run (COP only)."""
+    filtered: bool = False
+    """True once :func:`posterior_filter` has judged this stage (COP only; stored with it)."""
     point_id: int | None = None
     from_store: bool = False
     """True when an identical stored point answered the request (nothing was optimised)."""
@@ -73,6 +80,7 @@ class StageResult:
             "weights": None if self.weights is None else list(self.weights),
             "rho": self.rho,
             "accepted": self.accepted,
+            "filtered": self.filtered,
         }
 
     @classmethod
@@ -84,6 +92,7 @@ class StageResult:
             weights=None if w is None else tuple(w),
             rho=d.get("rho"),
             accepted=bool(d.get("accepted", True)),
+            filtered=bool(d.get("filtered", False)),
             point_id=point_id,
         )
 
@@ -114,13 +123,13 @@ class PlanResult:
 
     def u_sis(self, F) -> float:
         """U_SIS of objective values F (the posterior filter's measure)."""
-        return tch.tchebycheff(F, self.utopia, self.nadir, SIS_WEIGHTS, 1e-4, self.preset.planning.rho_normalised)
+        return tch.tchebycheff(F, self.utopia, self.nadir, SIS_WEIGHTS, FILTER_RHO, self.preset.planning.rho_normalised)
 
 
 def improvement_caps(init_F, utopia, nadir, normalised: bool, delta: float) -> tuple[float, float]:
     """(U_SIS cap, F_E2LOG cap) a point must stay strictly below to improve on INIT by δ in both:
     ((1 − δ) U_SIS(INIT), F_E2LOG(INIT) − δ |F_E2LOG(INIT)|)."""
-    u0 = tch.tchebycheff(init_F, utopia, nadir, SIS_WEIGHTS, 1e-4, normalised)
+    u0 = tch.tchebycheff(init_F, utopia, nadir, SIS_WEIGHTS, FILTER_RHO, normalised)
     e0 = float(init_F[2])
     return (1.0 - delta) * u0, e0 - delta * abs(e0)
 
@@ -262,15 +271,7 @@ def plan(
     get_flight(problem)  # build or load the library here once, before executor workers need it
     pd = problem.to_dict()
     limits = _limits(problem, None)
-    done: dict[str, StageResult] = {}
-    from_store: list[str] = []
-    if store is not None:
-        store.put_problem(key, pd)
-        for name in stages:
-            payload = store.get_stage(key, name)
-            if payload is not None and payload["result"]["status"] != "cancelled":
-                done[name] = StageResult.from_payload(payload)
-                from_store.append(name)
+    done, from_store = _stored_stages(store, key, pd, stages)
 
     def finish(stage: StageResult) -> StageResult:
         done[stage.name] = stage
@@ -288,18 +289,7 @@ def plan(
     z_init = init.z
     if not init.result.ok:  # nothing to optimise from: report why, store nothing
         nan = np.full(3, np.nan)
-        return PlanResult(
-            preset=problem,
-            problem_key=key,
-            target=problem.trajectory.resolved_target(),
-            stages=done,
-            utopia=nan,
-            nadir=nan,
-            payoff=np.full((3, 3), np.nan),
-            cop_accepted=False,
-            wall_time_s=time.perf_counter() - t0,
-            from_store=from_store,
-        )
+        return _plan_result(problem, key, done, nan, nan, np.full((3, 3), np.nan), t0, from_store)
 
     todo = [n for n in SINGLE_STAGES if n not in done]
     goals = {n: Goal("single", index=i) for i, n in enumerate(SINGLE_STAGES)}
@@ -314,27 +304,57 @@ def plan(
     payoff = np.array([done[n].F for n in SINGLE_STAGES])  # row j: F at a_j^O
     utopia = np.diag(payoff).copy()
     nadir = payoff.max(axis=0)
-    rho = problem.planning.rho
     for name, weights in (("sis", SIS_WEIGHTS), ("cop", COP_WEIGHTS)):
         if name in stages and name not in done:
-            caps = None
-            if name == "cop" and problem.planning.cop_mode == "constrained":
-                cu, ce = improvement_caps(
-                    init.F, utopia, nadir, problem.planning.rho_normalised, problem.planning.filter_min_improvement
-                )
-                caps = (float(cu), float(ce))
-            goal = Goal(
-                "tchebycheff",
-                weights=weights,
-                utopia=tuple(utopia),
-                nadir=tuple(nadir),
-                rho=rho,
-                normalised=problem.planning.rho_normalised,
-                caps=caps,
-            )
+            goal = _utility_goal(problem, name, weights, init.F, utopia, nadir)
             finish(run_stage(pd, name, goal, z_init, limits, progress, cancel))
 
-    result = PlanResult(
+    result = _plan_result(problem, key, done, utopia, nadir, payoff, t0, from_store)
+    if "cop" in done:
+        cop = done["cop"]
+        if not cop.filtered:
+            cop = posterior_filter(result, cop)
+            done["cop"] = cop
+            if store is not None and cop.result.status != "cancelled":
+                store.put_stage(key, "cop", cop.to_payload())
+        result.cop_accepted = cop.accepted
+    return result
+
+
+def _stored_stages(store, key: str, pd: dict, stages: tuple[str, ...]) -> tuple[dict[str, StageResult], list[str]]:
+    """(stages already in ``store`` (cancelled ones are redone), their names); registers the problem."""
+    done: dict[str, StageResult] = {}
+    from_store: list[str] = []
+    if store is not None:
+        store.put_problem(key, pd)
+        for name in stages:
+            payload = store.get_stage(key, name)
+            if payload is not None and payload["result"]["status"] != "cancelled":
+                done[name] = StageResult.from_payload(payload)
+                from_store.append(name)
+    return done, from_store
+
+
+def _utility_goal(problem: Preset, name: str, weights, init_F, utopia, nadir) -> Goal:
+    """The Tchebycheff goal of SIS or COP (``constrained`` COP: the filter's conditions as caps)."""
+    planning = problem.planning
+    caps = None
+    if name == "cop" and planning.cop_mode == "constrained":
+        cu, ce = improvement_caps(init_F, utopia, nadir, planning.rho_normalised, planning.filter_min_improvement)
+        caps = (float(cu), float(ce))
+    return Goal(
+        "tchebycheff",
+        weights=weights,
+        utopia=tuple(utopia),
+        nadir=tuple(nadir),
+        rho=planning.rho,
+        normalised=planning.rho_normalised,
+        caps=caps,
+    )
+
+
+def _plan_result(problem: Preset, key: str, done, utopia, nadir, payoff, t0: float, from_store) -> PlanResult:
+    return PlanResult(
         preset=problem,
         problem_key=key,
         target=problem.trajectory.resolved_target(),
@@ -346,15 +366,6 @@ def plan(
         wall_time_s=time.perf_counter() - t0,
         from_store=from_store,
     )
-    if "cop" in done:
-        cop = done["cop"]
-        if not cop.result.message.startswith("posterior filter"):
-            cop = posterior_filter(result, cop)
-            done["cop"] = cop
-            if store is not None and cop.result.status != "cancelled":
-                store.put_stage(key, "cop", cop.to_payload())
-        result.cop_accepted = cop.accepted
-    return result
 
 
 def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
@@ -383,7 +394,7 @@ def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
         if planning.cop_mode == "constrained":
             why = "constrained COP found no feasible point: " + why
         res = dataclasses.replace(res, message=f"posterior filter: {why}; " + res.message)
-        return dataclasses.replace(stage, result=res, accepted=False)
+        return dataclasses.replace(stage, result=res, accepted=False, filtered=True)
     k = int(np.flatnonzero(ok)[np.argmin(h["U"][ok])])
     flight = get_flight(result.preset)
     z = h["z"][k]
@@ -397,7 +408,7 @@ def posterior_filter(result: PlanResult, stage: StageResult) -> StageResult:
         U=float(h["U"][k]),
         message=f"posterior filter: iterate {k + 1} of {len(h['U'])} (run stopped: {res.message})",
     )
-    return dataclasses.replace(stage, result=res, accepted=True)
+    return dataclasses.replace(stage, result=res, accepted=True, filtered=True)
 
 
 def computed_points(result: PlanResult, store=None) -> list[StageResult]:
