@@ -48,10 +48,7 @@ import numpy as np
 from cop_app.config import MODEL_VERSION, Preset
 from cop_app.core import envelope, observability
 from cop_app.core.bezier import DecisionLayout, PiecewiseBezier, control_points_from_waypoints
-from cop_app.core.codegen import DEFAULT_CFLAGS, cache_dir, source_hash
-from cop_app.core.codegen import compile_function as _compile_one
-from cop_app.core.codegen import have_compiler as _have_compiler
-from cop_app.core.codegen import library_intact as _library_intact
+from cop_app.core.codegen import DEFAULT_CFLAGS, cache_dir, compile_function, have_compiler, library_intact, source_hash
 from cop_app.core.controller import NREF, lee_control
 from cop_app.core.model import NP, NU, NX, dynamics
 
@@ -626,7 +623,7 @@ def _compile(sym: SymbolicFlight, key: str, directory: Path) -> dict[str, Path]:
     # the reverse-mode libraries are by far the largest: start them first
     order = sorted(sym.functions, key=lambda n: not n.startswith("jac"))
     with ThreadPoolExecutor(max_workers=max(1, min(2, os.cpu_count() or 1))) as pool:
-        futures = {n: pool.submit(_compile_one, sym.functions[n], key, directory) for n in order}
+        futures = {n: pool.submit(compile_function, sym.functions[n], key, directory) for n in order}
         return {n: f.result() for n, f in futures.items()}
 
 
@@ -657,7 +654,7 @@ class CompiledFlight:
         libs = library_paths(key)
         fns: dict[str, ca.Function] | None = None
         mode = "virtual-machine"
-        if compile and use_cache and all(_library_intact(p) for p in libs.values()):
+        if compile and use_cache and all(library_intact(p) for p in libs.values()):
             try:
                 fns = {name: ca.external(name, str(path)) for name, path in libs.items()}
                 mode = "compiled-cached"
@@ -666,7 +663,7 @@ class CompiledFlight:
                 fns = None
         if fns is None:
             sym = build_symbolic(self.structure)
-            if compile and _have_compiler():
+            if compile and have_compiler():
                 try:
                     libs = _compile(sym, key, cache_dir())
                     fns = {name: ca.external(name, str(path)) for name, path in libs.items()}
