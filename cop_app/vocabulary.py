@@ -110,3 +110,44 @@ _STATUS_MEANING = {
     Status.FAILED: "the optimiser failed (NLopt's generic error)",
     Status.CANCELLED: "cancelled by the user",
 }
+
+
+class JobState(StrEnum):
+    """The state of one dashboard job kind (:mod:`cop_app.app.jobs` events,
+    :class:`cop_app.app.state.JobStatus`)."""
+
+    IDLE = "idle"
+    """Nothing requested yet."""
+    QUEUED = "queued"
+    """Requested, waiting for its kind's slot or its debounce."""
+    STARTED = "started"
+    """Submitted to a worker."""
+    RUNNING = "running"
+    """Started, and the worker said which item it works on (the status shows it)."""
+    DONE = "done"
+    FAILED = "failed"
+    """An exception in the worker, or a worker process that died."""
+    CANCELLED = "cancelled"
+    """Stopped by Cancel (a running job) or dropped (a waiting request)."""
+    SUPERSEDED = "superseded"
+    """A waiting request replaced by a newer one of its kind."""
+    POOL_REPLACED = "pool-replaced"
+    """The worker pool was restarted after a crash (kind ``"pool"``)."""
+    PREEMPTED = "preempted"
+    """The background sweep yielded to a foreground request (kind ``"sweep"``)."""
+    REQUEUED = "requeued"
+    """A sweep item went back to the queue (pre-empted, or its worker died)."""
+
+    @property
+    def active(self) -> bool:
+        """A worker is on it (started or running)."""
+        return self in ACTIVE_JOB_STATES
+
+    @property
+    def ended(self) -> bool:
+        """The job is over (done, failed or cancelled)."""
+        return self in ENDED_JOB_STATES
+
+
+ACTIVE_JOB_STATES: frozenset[JobState] = frozenset({JobState.STARTED, JobState.RUNNING})
+ENDED_JOB_STATES: frozenset[JobState] = frozenset({JobState.DONE, JobState.FAILED, JobState.CANCELLED})

@@ -66,9 +66,9 @@ def test_plan_reaches_state_store_and_trajectories(studio):
     assert set(s.trajectories) >= set(STAGES)  # every stage has its nominal flight for the 3-D view
     traj = s.trajectories["cop"]
     n = s.problem.steps + 1
-    assert traj["r"].shape == (n, 3) and traj["q_wxyz"].shape == (n, 4) and traj["pi_norm"].shape == (n,)
-    np.testing.assert_allclose(traj["r"][0], s.problem.trajectory.start[:3], atol=1e-12)
-    assert np.linalg.norm(traj["r"][-1] - s.target[:3]) < 0.05
+    assert traj.r.shape == (n, 3) and traj.q_wxyz.shape == (n, 4) and traj.pi_norm.shape == (n,)
+    np.testing.assert_allclose(traj.r[0], s.problem.trajectory.start[:3], atol=1e-12)
+    assert np.linalg.norm(traj.r[-1] - s.target[:3]) < 0.05
     for name in STAGES:
         assert studio.store.get_stage(s.problem_key, name) is not None
         assert studio.store.get_blob(s.problem_key, f"traj-{name}") is not None

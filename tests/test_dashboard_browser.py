@@ -11,35 +11,17 @@ from __future__ import annotations
 import os
 import re
 import signal
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_helpers import ARTIFACTS, BROWSER_MARKS, chromium_context, open_dashboard, screenshot_on_failure, wait_for
 from PIL import Image
 
-from cop_app.app.measure import CHROMIUM_ARGS
 from cop_app.app.scene import fit_camera
 
-CHROMIUM = Path("/usr/bin/chromium")
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(
-        not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium (apt install chromium)"
-    ),
-]
-
-
-def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+pytestmark = BROWSER_MARKS
 
 
 # ------------------------------------------------------------------------------------- fixtures
@@ -58,28 +40,13 @@ def app(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser_context():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="cop-chromium-"),
-            executable_path=str(CHROMIUM),
-            args=CHROMIUM_ARGS,
-            headless=True,
-            viewport={"width": 1600, "height": 1000},
-            accept_downloads=True,
-        )
+    with chromium_context(viewport={"width": 1600, "height": 1000}, accept_downloads=True) as context:
         yield context
-        context.close()
 
 
 def open_page(context, app, viewport=None):
-    page = context.new_page()
-    if viewport:
-        page.set_viewport_size(viewport)
+    page = open_dashboard(context, app.url, viewport=viewport)
     page.set_default_timeout(60_000)
-    page.goto(app.url)
-    page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=90_000)
     return page
 
 
@@ -123,15 +90,8 @@ def pause(page, app) -> None:
 @pytest.fixture
 def page(request, browser_context, app):
     page = open_page(browser_context, app)
-    failed_before = request.session.testsfailed
-    yield page
-    if request.session.testsfailed > failed_before:  # the call phase failed: keep what the page showed
-        ARTIFACTS.mkdir(exist_ok=True)
-        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", request.node.name)
-        try:
-            page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
-        except Exception:  # noqa: BLE001 - a screenshot must not hide the failure
-            pass
+    with screenshot_on_failure(request, page):
+        yield page
     page.close()
 
 
@@ -191,9 +151,9 @@ def test_page_loads_and_draws_the_scene(page, app):
     assert "Connecting..." not in body_text(page)
     tab(page, "Pareto")
     page.locator(".cop-points td", has_text="Θ-optimal").first.wait_for()  # the computed-points table
-    assert set(app.scene.curves) >= {"init", "pi", "theta", "e2log", "sis", "cop"}
+    assert set(app.scene.curves) >= {"init", "e2log", "sis"}  # the default comparison set, drawn
     assert app.scene.selected == "cop" and app.scene.quad.visible  # flying the selection, drawn by λ_min colour
-    assert app.scene.curves["sis"].visible and not app.scene.curves["pi"].visible  # default comparison set
+    assert app.scene.curves["sis"].visible and "pi" not in app.scene.curves  # hidden ones: no scene node
 
 
 def test_weight_slider_and_compute_adds_a_point_and_its_curve(page, app):
@@ -209,7 +169,7 @@ def test_weight_slider_and_compute_adds_a_point_and_its_curve(page, app):
     name = latest_point(app)
     label = name.replace("point-", "Point ")
     page.get_by_role("cell", name=label).first.wait_for()  # in the points table
-    wait_for(lambda: app.scene.selected == name and name in app.scene.curves, 10, "its curve")
+    wait_for(lambda: app.scene.selected == name, 10, "its curve (the λ_min overlay of the selection)")
     assert app.studio.state.points[name].weights == pytest.approx((0.6, 0.2, 0.2))
 
 

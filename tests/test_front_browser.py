@@ -8,40 +8,22 @@ point at once; the front CSV downloads. A failing test leaves a screenshot in ``
 from __future__ import annotations
 
 import re
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_helpers import BROWSER_MARKS, chromium_context, open_dashboard, screenshot_on_failure, wait_for
 
 from cop_app.app.controller import AUTO_DEBOUNCE_S
-from cop_app.app.measure import CHROMIUM_ARGS
 from cop_app.planning import front
 
-CHROMIUM = Path("/usr/bin/chromium")
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(
-        not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium (apt install chromium)"
-    ),
-]
+pytestmark = BROWSER_MARKS
 
 PLOTTED_POINTS_JS = """() => Math.max(0, ...Array.from(document.querySelectorAll('.js-plotly-plot'))
     .map(gd => (gd._fullData || []).filter(t => t.name === 'points (id)').reduce((n, t) => n + (t.x || []).length, 0)))"""
 """The most user points (the Pareto scatter's one "points (id)" trace) that one plotly figure draws
 (``_fullData``: plotly's decoded arrays; ``data`` keeps the figure's base64-encoded ones)."""
-
-
-def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -56,36 +38,16 @@ def app(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(app, request):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="cop-chromium-"),
-            executable_path=str(CHROMIUM),
-            args=CHROMIUM_ARGS,
-            headless=True,
-            viewport={"width": 1600, "height": 1000},
-            accept_downloads=True,
-        )
-        page = context.new_page()
+    with chromium_context(viewport={"width": 1600, "height": 1000}, accept_downloads=True) as context:
+        page = open_dashboard(context, app.url, timeout_ms=60_000)
         page.set_default_timeout(30_000)
-        page.goto(app.url)
-        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
         yield page
-        context.close()
 
 
 @pytest.fixture(autouse=True)
-def screenshot_on_failure(request, page):
-    failed_before = request.session.testsfailed
-    yield
-    if request.session.testsfailed > failed_before:
-        ARTIFACTS.mkdir(exist_ok=True)
-        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", request.node.name)
-        try:
-            page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
-        except Exception:  # noqa: BLE001
-            pass
+def _screenshot_on_failure(request, page):
+    with screenshot_on_failure(request, page):
+        yield
 
 
 def tab(page, name: str) -> None:

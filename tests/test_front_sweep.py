@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from browser_helpers import wait_for as poll_until
 
 from cop_app.app.controller import Studio
 from cop_app.app.front_sweep import FrontSweep
@@ -16,12 +17,7 @@ from cop_app.planning import front
 
 
 def wait_for(predicate, timeout: float = 120.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    poll_until(predicate, timeout, what)  # the shared poll, with this module's longer default
 
 
 @pytest.fixture(scope="module")

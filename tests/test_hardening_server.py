@@ -24,12 +24,12 @@ import pytest
 import viser
 import websockets.exceptions
 import websockets.sync.client
+from browser_helpers import chromium_context, needs_chromium, wait_for
 
 from cop_app.app.access import AccessPolicy, page_url, refuse_value, split_host, viser_internals
 from cop_app.app.server import BindError, build_app, check_bind
 from cop_app.config import PresetError
 
-CHROMIUM = Path("/usr/bin/chromium")
 PROTOCOL = f"viser-v{viser.__version__}"
 CAMERA = {
     "type": "ViewerCameraMessage",
@@ -43,15 +43,6 @@ CAMERA = {
     "look_at": [0.0, 0.0, 0.0],
     "up_direction": [0.0, 0.0, 1.0],
 }
-
-
-def wait_for(predicate, timeout: float = 20.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 # --------------------------------------------------------------------------------- policy rules
@@ -329,7 +320,6 @@ def test_controller_entry_points_refuse_bad_values(app):
 
 
 # --------------------------------------------------------------------------------- real browser
-needs_chromium = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
 
 PROBE = """
 async ([url, protocol]) => {
@@ -372,20 +362,9 @@ def foreign_site():
 
 @pytest.fixture(scope="module")
 def chromium():
-    from playwright.sync_api import sync_playwright
-
-    from cop_app.app.measure import CHROMIUM_ARGS
-
-    with sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="cop-chromium-"),
-            executable_path=str(CHROMIUM),
-            # evil.example resolves to this machine: what a DNS-rebinding attacker arranges
-            args=[*CHROMIUM_ARGS, "--host-resolver-rules=MAP evil.example 127.0.0.1"],
-            headless=True,
-        )
+    # evil.example resolves to this machine: what a DNS-rebinding attacker arranges
+    with chromium_context(extra_args=["--host-resolver-rules=MAP evil.example 127.0.0.1"]) as context:
         yield context
-        context.close()
 
 
 def _connected(page, timeout_s: float) -> bool:

@@ -27,6 +27,14 @@ import numpy as np
 from cop_app.app import workers as worker_fns
 from cop_app.app.access import checked_number, checked_target
 from cop_app.app.jobs import JobEvent, JobManager, JobSpec
+from cop_app.app.messages import (
+    EvaluationReady,
+    EvaluationStarted,
+    Progress,
+    StageFinished,
+    TrajectoryReady,
+    WorkerMessage,
+)
 from cop_app.app.state import (
     RHO_LOG10_RANGE,
     AppState,
@@ -40,6 +48,7 @@ from cop_app.evaluation.plots import kind_label
 from cop_app.io.store import ResultStore, StoreError
 from cop_app.planning import pipeline, tchebycheff
 from cop_app.planning.pipeline import STAGES, PlanResult, StageResult
+from cop_app.vocabulary import JobState
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +174,7 @@ class Studio:
         """Redraw the status once a second while a job runs (its elapsed time, the compile note)."""
         while not self._closed.wait(TICK_S):
             with self.state.lock:
-                running = any(js.state in ("started", "running") for js in self.state.jobs.values())
+                running = any(js.state.active for js in self.state.jobs.values())
             if running:
                 self.notify("status")
 
@@ -217,11 +226,11 @@ class Studio:
             if _trajectory_blob(name) in blobs:
                 payload = self._safe(self.store.get_blob, key, _trajectory_blob(name))
                 if payload is not None:
-                    state.trajectories[name] = payload
+                    state.set_trajectory(name, payload)
             if _evaluation_blob(name) in blobs:
                 payload = self._safe(self.store.get_blob, key, _evaluation_blob(name))
                 if payload is not None:
-                    state.evaluations[name] = payload
+                    state.set_evaluation(name, payload)
         if all(n in state.stages for n in STAGES) and self._compiled(problem):
             try:
                 state.plan = pipeline.plan(problem, store=self.store)  # answered from the store
@@ -441,93 +450,8 @@ class Studio:
             if self.state.plan is None:
                 self.state.message = "Planning: each stage is stored as soon as it finishes."
         self.notify("status")
-        written: set[tuple[str, str]] = set()
-
-        def put_stage(name: str, payload: dict) -> None:
-            self.store.put_stage(key, name, payload)
-            if self._is_current(key):
-                with self.state.lock:
-                    self.state.stages[name] = StageResult.from_payload(payload)
-                    if not self.state.selected_by_user and (self.state.selected is None or name == "cop"):
-                        self.state.selected = name  # follow the plan: INIT first, COP when it is there
-                self.notify("points", "progress", "scene", "plots", "selection")
-
-        def put_trajectory(name: str, payload: dict) -> None:
-            if ("traj", name) in written:
-                return
-            written.add(("traj", name))
-            self.store.put_blob(key, _trajectory_blob(name), payload)
-            if self._is_current(key):
-                with self.state.lock:
-                    self.state.trajectories[name] = payload
-                self.notify("scene", "selection")
-
-        def on_message(msg: tuple) -> None:
-            if msg[0] == "progress" and self._is_current(key):
-                _, stage, evaluation, cost = msg
-                with self.state.lock:
-                    self.state.compiling = False  # optimising: the library is built
-                    self.state.progress[stage] = StageProgress(max(evaluation, 0), cost, evaluation == -1)
-                self.notify("progress")
-            elif msg[0] == "stage":
-                written.add(("stage", msg[1]))
-                put_stage(msg[1], msg[2])
-            elif msg[0] == "trajectory":
-                put_trajectory(msg[1], msg[2])
-
-        def on_done(result: dict) -> None:
-            for name, payload in result.get("stages", {}).items():
-                if ("stage", name) not in written:
-                    put_stage(name, payload)
-            for name, payload in result.get("trajectories", {}).items():
-                put_trajectory(name, payload)
-            if result["status"] != "done":
-                if self._is_current(key):
-                    with self.state.lock:
-                        self.state.message = "Plan cancelled: finished stages are kept in the store."
-                    self.notify("status", "progress")
-                return
-            stages = {n: StageResult.from_payload(p) for n, p in result["all_stages"].items()}
-            plan = PlanResult(
-                preset=problem,
-                problem_key=key,
-                target=problem.trajectory.resolved_target(),
-                stages=stages,
-                utopia=np.asarray(result["utopia"]),
-                nadir=np.asarray(result["nadir"]),
-                payoff=np.asarray(result["payoff"]),
-                cop_accepted=bool(result["cop_accepted"]),
-                wall_time_s=float(result["wall_time_s"]),
-            )
-            if self._is_current(key):
-                with self.state.lock:
-                    self.state.plan = plan
-                    self.state.stages.update(stages)
-                    if self.state.selected is None or not self.state.selected_by_user:
-                        self.state.selected = "cop"
-                    verdict = "accepted" if plan.cop_accepted else "rejected"
-                    self.state.message = (
-                        f"Plan done in {plan.wall_time_s:.1f} s; COP {verdict} by the posterior filter."
-                    )
-                self.notify(*PARTS)
-                self.request_trajectories()
-                self.request_evaluations()
-
-        def build() -> JobSpec:
-            cached = {n: p for n in STAGES if (p := self._safe(self.store.get_stage, key, n)) is not None}
-            blobs = set(self._safe(self.store.list_blobs, key, "traj-") or [])
-            have = [n for n in STAGES if _trajectory_blob(n) in blobs]
-            self.store.put_problem(key, problem.to_dict())
-            return JobSpec(
-                worker_fns.run_plan,
-                (problem.to_dict(), cached, have),
-                label=f"plan {problem.name}",
-                on_message=on_message,
-                on_done=on_done,
-                on_error=self._fail,
-            )
-
-        self.jobs.submit("plan", build, label=f"plan {problem.name}")
+        job = _PlanJob(self, problem, key)
+        self.jobs.submit("plan", job.build, label=f"plan {problem.name}")
 
     def request_point(self, weights=None, rho: float | None = None, *, debounce_s: float = 0.0) -> bool:
         """A (w, ρ) Pareto point from the finished plan (default: the current sliders). False if refused."""
@@ -546,10 +470,10 @@ class Studio:
             return False
         label = f"point w=({w[0]:.2f}, {w[1]:.2f}, {w[2]:.2f}) ρ={r:.1e}"
 
-        def on_message(msg: tuple) -> None:
-            if msg[0] == "progress" and self._is_current(key):
+        def on_message(msg: WorkerMessage) -> None:
+            if isinstance(msg, Progress) and self._is_current(key):
                 with self.state.lock:
-                    self.state.progress["point"] = StageProgress(max(msg[2], 0), msg[3], msg[2] == -1)
+                    self.state.progress["point"] = StageProgress(max(msg.evaluation, 0), msg.cost, msg.done)
                 self.notify("progress")
 
         def on_done(result: dict) -> None:
@@ -571,7 +495,7 @@ class Studio:
             stage = StageResult.from_payload(result["stage"], point_id=point_id)
             with self.state.lock:
                 self.state.points[name] = stage
-                self.state.trajectories[name] = result["trajectory"]
+                self.state.set_trajectory(name, result["trajectory"])
                 self.state.selected, self.state.selected_by_user = name, True
                 self.state.progress.pop("point", None)
                 filt = "accepted" if stage.accepted else "rejected"
@@ -604,6 +528,7 @@ class Studio:
             AppState.missing_trajectories,
             _trajectory_blob,
             "trajectories",
+            AppState.set_trajectory,
             ("scene", "selection"),
         )
 
@@ -615,10 +540,11 @@ class Studio:
             AppState.missing_evaluations,
             _evaluation_blob,
             "evaluations",
+            AppState.set_evaluation,
             ("plots", "status"),
         )
 
-    def _request_items(self, kind, fn, missing, blob_name, attr, parts) -> None:
+    def _request_items(self, kind, fn, missing, blob_name, attr, store_in, parts) -> None:
         with self.state.lock:
             problem, key = self.state.problem, self.state.problem_key
         done: set[str] = set()
@@ -630,17 +556,17 @@ class Studio:
             self.store.put_blob(key, blob_name(name), payload)
             if self._is_current(key):
                 with self.state.lock:
-                    getattr(self.state, attr)[name] = payload
+                    store_in(self.state, name, payload)
                     self.state.progress.pop(kind, None)
                 self.notify(*parts)
 
-        def on_message(msg: tuple) -> None:
-            if msg[0] == "started" and self._is_current(key):
+        def on_message(msg: WorkerMessage) -> None:
+            if isinstance(msg, EvaluationStarted) and self._is_current(key):
                 with self.state.lock:
-                    self.state.jobs[kind] = JobStatus("running", kind_label(msg[1]))
+                    self.state.jobs[kind] = JobStatus(JobState.RUNNING, kind_label(msg.name))
                 self.notify("status")
-            elif msg[0] in ("trajectory", "evaluation"):
-                put(msg[1], msg[2])
+            elif isinstance(msg, TrajectoryReady | EvaluationReady):
+                put(msg.name, msg.payload)
 
         def on_done(result: dict) -> None:
             for name, payload in result.get(attr, {}).items():
@@ -717,22 +643,24 @@ class Studio:
         if event.kind in ("warm-up", "direct"):
             return
         with self.state.lock:
-            if event.what == "pool-replaced":
+            if event.what == JobState.POOL_REPLACED:
                 self.state.message = "A worker process died; the worker pool was restarted."
             elif event.kind != "pool":
                 previous = self.state.jobs.get(event.kind)
-                started = time.monotonic() if event.what == "started" or previous is None else previous.started_at
+                started = (
+                    time.monotonic() if event.what == JobState.STARTED or previous is None else previous.started_at
+                )
                 self.state.jobs[event.kind] = JobStatus(event.what, event.label or event.message, started)
-                if event.kind == "plan" and event.what in ("done", "failed", "cancelled"):
+                ended = event.what.ended
+                if event.kind == "plan" and ended:
                     self.state.compiling = False
-                if event.what == "failed":
+                if event.what == JobState.FAILED:
                     self.state.error = event.message
-                ended = event.what in ("done", "failed", "cancelled")
-                if event.kind == "plan" and (ended or event.what == "started"):  # no stale "running" rows
+                if event.kind == "plan" and (ended or event.what == JobState.STARTED):  # no stale "running" rows
                     self.state.progress = {k: v for k, v in self.state.progress.items() if k not in STAGES}
                 elif ended:
                     self.state.progress.pop(event.kind, None)
-        self.notify("status", "progress", "error" if event.what == "failed" else "status")
+        self.notify("status", "progress", "error" if event.what == JobState.FAILED else "status")
 
     def close(self) -> None:
         """Stop the workers and close the store."""
@@ -741,3 +669,104 @@ class Studio:
             self._warm_timer.cancel()
         self.jobs.shutdown()
         self.store.close()
+
+
+class _PlanJob:
+    """One plan request: what its worker needs when it starts, and where each result goes (the
+    store first, then the state while the problem is still the current one)."""
+
+    def __init__(self, studio: Studio, problem, key: str):
+        self.studio, self.problem, self.key = studio, problem, key
+        self.written: set[tuple[str, str]] = set()
+        """("stage" | "traj", name) already delivered by a message (the final result repeats them)."""
+
+    def build(self) -> JobSpec:
+        """The job, from what the store holds when it starts (finished stages, drawn trajectories)."""
+        st, key = self.studio, self.key
+        cached = {n: p for n in STAGES if (p := st._safe(st.store.get_stage, key, n)) is not None}
+        blobs = set(st._safe(st.store.list_blobs, key, "traj-") or [])
+        have = [n for n in STAGES if _trajectory_blob(n) in blobs]
+        st.store.put_problem(key, self.problem.to_dict())
+        return JobSpec(
+            worker_fns.run_plan,
+            (self.problem.to_dict(), cached, have),
+            label=f"plan {self.problem.name}",
+            on_message=self.on_message,
+            on_done=self.on_done,
+            on_error=st._fail,
+        )
+
+    def on_message(self, msg: WorkerMessage) -> None:
+        st = self.studio
+        if isinstance(msg, Progress) and st._is_current(self.key):
+            with st.state.lock:
+                st.state.compiling = False  # optimising: the library is built
+                st.state.progress[msg.stage] = StageProgress(max(msg.evaluation, 0), msg.cost, msg.done)
+            st.notify("progress")
+        elif isinstance(msg, StageFinished):
+            self.written.add(("stage", msg.name))
+            self.put_stage(msg.name, msg.payload)
+        elif isinstance(msg, TrajectoryReady):
+            self.put_trajectory(msg.name, msg.payload)
+
+    def put_stage(self, name: str, payload: dict) -> None:
+        st = self.studio
+        st.store.put_stage(self.key, name, payload)
+        if st._is_current(self.key):
+            with st.state.lock:
+                st.state.stages[name] = StageResult.from_payload(payload)
+                if not st.state.selected_by_user and (st.state.selected is None or name == "cop"):
+                    st.state.selected = name  # follow the plan: INIT first, COP when it is there
+            st.notify("points", "progress", "scene", "plots", "selection")
+
+    def put_trajectory(self, name: str, payload: dict) -> None:
+        if ("traj", name) in self.written:
+            return
+        self.written.add(("traj", name))
+        st = self.studio
+        st.store.put_blob(self.key, _trajectory_blob(name), payload)
+        if st._is_current(self.key):
+            with st.state.lock:
+                st.state.set_trajectory(name, payload)
+            st.notify("scene", "selection")
+
+    def on_done(self, result: dict) -> None:
+        """Stages and trajectories the messages did not bring, then the plan (or the cancel note)."""
+        st = self.studio
+        for name, payload in result.get("stages", {}).items():
+            if ("stage", name) not in self.written:
+                self.put_stage(name, payload)
+        for name, payload in result.get("trajectories", {}).items():
+            self.put_trajectory(name, payload)
+        if result["status"] != "done":
+            if st._is_current(self.key):
+                with st.state.lock:
+                    st.state.message = "Plan cancelled: finished stages are kept in the store."
+                st.notify("status", "progress")
+            return
+        plan = self.plan_result(result)
+        if st._is_current(self.key):
+            with st.state.lock:
+                st.state.plan = plan
+                st.state.stages.update(plan.stages)
+                if st.state.selected is None or not st.state.selected_by_user:
+                    st.state.selected = "cop"
+                verdict = "accepted" if plan.cop_accepted else "rejected"
+                st.state.message = f"Plan done in {plan.wall_time_s:.1f} s; COP {verdict} by the posterior filter."
+            st.notify(*PARTS)
+            st.request_trajectories()
+            st.request_evaluations()
+
+    def plan_result(self, result: dict) -> PlanResult:
+        """The :class:`PlanResult` of a finished worker result (``run_plan``'s "done" keys)."""
+        return PlanResult(
+            preset=self.problem,
+            problem_key=self.key,
+            target=self.problem.trajectory.resolved_target(),
+            stages={n: StageResult.from_payload(p) for n, p in result["all_stages"].items()},
+            utopia=np.asarray(result["utopia"]),
+            nadir=np.asarray(result["nadir"]),
+            payoff=np.asarray(result["payoff"]),
+            cop_accepted=bool(result["cop_accepted"]),
+            wall_time_s=float(result["wall_time_s"]),
+        )

@@ -18,7 +18,7 @@ import math
 import numpy as np
 import viser
 
-from cop_app.app.panels import Panel, _empty_figure, _user
+from cop_app.app.panels import Panel, _empty_figure, _user, on_user_values
 from cop_app.evaluation import front_plots
 from cop_app.evaluation.plots import kind_label
 from cop_app.planning import front
@@ -120,13 +120,7 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
         if _user(event):
             nav.set_mode(MODES[event.target.value])
 
-    for index, slider in enumerate(aspiration):
-
-        def on_aspiration(event, index=index) -> None:
-            if _user(event):
-                nav.set_reference(index, float(event.target.value))
-
-        slider.on_update(on_aspiration)
+    on_user_values(aspiration, nav.set_reference)
 
     @reference_button.on_click
     def _(event) -> None:

@@ -27,6 +27,7 @@ import numpy as np
 
 from cop_app.app import workers as worker_fns
 from cop_app.app.jobs import JobManager, JobSpec, SweepItem, SweepStatus
+from cop_app.app.messages import EvaluationReady, WorkerMessage
 from cop_app.config import PresetError, preset_from_dict
 from cop_app.planning import front, pipeline
 from cop_app.planning.optimize import Cancelled
@@ -334,7 +335,7 @@ class FrontNavigator:
         name = f"point-{point_id}"
         with st.state.lock:
             st.state.points[name] = StageResult.from_payload(payload, point_id=point_id)
-            st.state.trajectories[name] = trajectory
+            st.state.set_trajectory(name, trajectory)
         self._record_hv()
         st.notify("points", "scene", "plots", "front")
 
@@ -512,7 +513,7 @@ class FrontNavigator:
             self._remember(key, point_id, result["stage"])
             with st.state.lock:
                 st.state.points[name] = stage
-                st.state.trajectories[name] = result["trajectory"]
+                st.state.set_trajectory(name, result["trajectory"])
                 st.state.selected, st.state.selected_by_user = name, True
                 feasible = "" if stage.result.ok else f" — {stage.result.status}: {stage.result.message}"
                 st.state.message = f"Reference point → Point {point_id}{feasible}"
@@ -562,12 +563,12 @@ class FrontNavigator:
             st.store.put_blob(key, f"eval-{name}", payload)
             if st._is_current(key):
                 with st.state.lock:
-                    st.state.evaluations[name] = payload
+                    st.state.set_evaluation(name, payload)
                 st.notify("plots", "front")
 
-        def on_message(msg: tuple) -> None:
-            if msg[0] == "evaluation":
-                put(msg[1], msg[2])
+        def on_message(msg: WorkerMessage) -> None:
+            if isinstance(msg, EvaluationReady):
+                put(msg.name, msg.payload)
 
         st.jobs.run(
             JobSpec(

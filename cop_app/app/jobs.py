@@ -44,9 +44,10 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing.managers import SyncManager
-from typing import Any
+from typing import Any, NamedTuple
 
 from cop_app.lifetime import die_with_parent
+from cop_app.vocabulary import JobState
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,7 @@ class JobSpec:
     """One job: a top-level worker function, its arguments, and where its results go.
 
     ``fn(*args, cancel=..., emit=..., **kwargs)`` runs in a worker; ``on_message(msg)`` receives
-    every tuple it emits, ``on_done(result)`` its return value, ``on_error(text)`` a failure
+    every message it emits (for the dashboard's workers a :data:`~cop_app.app.messages.WorkerMessage`), ``on_done(result)`` its return value, ``on_error(text)`` a failure
     (exception in the worker, or a worker process that died). Callbacks run in the server.
     """
 
@@ -67,22 +68,25 @@ class JobSpec:
     args: tuple = ()
     kwargs: dict = field(default_factory=dict)
     label: str = ""
-    on_message: Callable[[tuple], None] | None = None
+    on_message: Callable[[Any], None] | None = None
     on_done: Callable[[Any], None] | None = None
     on_error: Callable[[str], None] | None = None
 
 
 @dataclass
 class JobEvent:
-    """A change of a job kind's state, for status displays: queued, started, done, failed,
-    cancelled (a waiting request dropped by Cancel), superseded (replaced by a newer request),
-    pool-replaced (after a crash)."""
+    """A change of a job kind's state, for status displays (:class:`~cop_app.vocabulary.JobState`):
+    queued, started, done, failed, cancelled (also a waiting request dropped by Cancel), superseded
+    (replaced by a newer request), pool-replaced (after a crash)."""
 
     kind: str
-    what: str
+    what: JobState
     job_id: int | None = None
     label: str = ""
     message: str = ""
+
+    def __post_init__(self) -> None:
+        self.what = JobState(self.what)
 
 
 @dataclass
@@ -165,11 +169,18 @@ def _init_worker(parent_pid: int | None = None) -> None:
         pass
 
 
+class Relayed(NamedTuple):
+    """What a worker puts on the Manager queue: the job's id and one message it emitted."""
+
+    job_id: int
+    message: Any
+
+
 def _run_in_worker(fn, job_id: int, queue, cancel_event, args: tuple, kwargs: dict):
     """Entry point in the worker: wire ``cancel`` and ``emit`` to the Manager event and queue."""
 
-    def emit(message: tuple) -> None:
-        queue.put((job_id, message))
+    def emit(message) -> None:
+        queue.put(Relayed(job_id, message))
 
     def cancel() -> bool:
         return cancel_event.is_set()
@@ -239,8 +250,8 @@ class JobManager:
             self._cond.notify_all()
         self._flush_events()
         if old is not None:
-            self._emit(JobEvent(kind, "superseded", label=old.label))
-        self._emit(JobEvent(kind, "queued", label=label))
+            self._emit(JobEvent(kind, JobState.SUPERSEDED, label=old.label))
+        self._emit(JobEvent(kind, JobState.QUEUED, label=label))
 
     def run(self, spec: JobSpec, kind: str = "direct") -> None:
         """Start a job now, outside the coalescing slots (e.g. a file export)."""
@@ -263,7 +274,7 @@ class JobManager:
                 if kinds is None or kind in kinds:
                     req = self._pending.pop(kind)
                     hit.append(kind)
-                    self._emit_later(JobEvent(kind, "cancelled", label=req.label, message="request dropped"))
+                    self._emit_later(JobEvent(kind, JobState.CANCELLED, label=req.label, message="request dropped"))
             for kind, job in self._running.items():
                 if kinds is None or kind in kinds:
                     hit.append(kind)
@@ -332,7 +343,7 @@ class JobManager:
                 on_finished,
             )
             self.last_sweep = status
-            self._emit_later(JobEvent("sweep", "queued", label=label, message=f"{len(items)} items"))
+            self._emit_later(JobEvent("sweep", JobState.QUEUED, label=label, message=f"{len(items)} items"))
             self._check_sweep_finished_locked(self._sweep)  # nothing to do: done at once
             self._cond.notify_all()
         self._flush_events()
@@ -410,7 +421,7 @@ class JobManager:
                     job.cancel_event.set()
                 except (OSError, EOFError, BrokenPipeError) as exc:  # pragma: no cover - manager gone
                     log.warning("could not pre-empt sweep job %s: %s", job.job_id, exc)
-        self._emit_later(JobEvent("sweep", "preempted", label=sweep.status.label, message=f"by {kind}"))
+        self._emit_later(JobEvent("sweep", JobState.PREEMPTED, label=sweep.status.label, message=f"by {kind}"))
 
     def _stop_sweep_locked(self, state: str) -> None:
         sweep = self._sweep
@@ -423,7 +434,7 @@ class JobManager:
                 job.cancel_event.set()
             except (OSError, EOFError, BrokenPipeError):  # pragma: no cover
                 pass
-        self._emit_later(JobEvent("sweep", "cancelled", label=sweep.status.label, message=state))
+        self._emit_later(JobEvent("sweep", JobState.CANCELLED, label=sweep.status.label, message=state))
         self._check_sweep_finished_locked(sweep)
 
     def _sweep_can_start_locked(self) -> bool:
@@ -451,7 +462,9 @@ class JobManager:
                 log.exception("building sweep item %r failed", item.key)
                 with self._cond:
                     sweep.status.lost.append(item.key)
-                self._emit(JobEvent("sweep", "failed", label=f"{item.key}", message=f"{type(exc).__name__}: {exc}"))
+                self._emit(
+                    JobEvent("sweep", JobState.FAILED, label=f"{item.key}", message=f"{type(exc).__name__}: {exc}")
+                )
             with self._cond:
                 sweep.starting -= 1
                 if spec is None:
@@ -481,7 +494,7 @@ class JobManager:
             self._emit_later(
                 JobEvent(
                     "sweep",
-                    "done",
+                    JobState.DONE,
                     label=sweep.status.label,
                     message=f"{len(sweep.status.delivered)} of {sweep.status.total} delivered",
                 )
@@ -518,7 +531,11 @@ class JobManager:
         if requeue and alive:
             self._emit(
                 JobEvent(
-                    "sweep", "requeued", job.job_id, job.spec.label, "pre-empted" if exc is None else "worker died"
+                    "sweep",
+                    JobState.REQUEUED,
+                    job.job_id,
+                    job.spec.label,
+                    "pre-empted" if exc is None else "worker died",
                 )
             )
         elif not requeue:
@@ -568,13 +585,13 @@ class JobManager:
                 break
             except (BrokenProcessPool, RuntimeError) as exc:
                 if attempt:
-                    self._emit_later(JobEvent(kind, "failed", job_id, spec.label, f"could not start: {exc}"))
+                    self._emit_later(JobEvent(kind, JobState.FAILED, job_id, spec.label, f"could not start: {exc}"))
                     return None
                 self._replace_pool_locked(self._executor, f"the worker pool was unusable ({exc})")
         self._jobs[job_id] = job
         self.starts[kind] += 1
         job.future.add_done_callback(lambda _f, job=job: self._completed(job))
-        self._emit_later(JobEvent(kind, "started", job_id, spec.label))
+        self._emit_later(JobEvent(kind, JobState.STARTED, job_id, spec.label))
         return job
 
     def _replace_pool_locked(self, broken: ProcessPoolExecutor, why: str) -> None:
@@ -584,7 +601,7 @@ class JobManager:
         broken.shutdown(wait=False, cancel_futures=True)
         self._executor = self._new_executor()
         self.pool_replacements += 1
-        self._emit_later(JobEvent("pool", "pool-replaced", message=why))
+        self._emit_later(JobEvent("pool", JobState.POOL_REPLACED, message=why))
 
     def _completed(self, job: _Job) -> None:
         with self._cond:
@@ -622,10 +639,12 @@ class JobManager:
                         spec = req.build()
                     except Exception as exc:  # noqa: BLE001 - a bad request is reported, not fatal
                         log.exception("building a %s job failed", kind)
-                        self._emit(JobEvent(kind, "failed", label=req.label, message=f"{type(exc).__name__}: {exc}"))
+                        self._emit(
+                            JobEvent(kind, JobState.FAILED, label=req.label, message=f"{type(exc).__name__}: {exc}")
+                        )
                         continue
                     if spec is None:
-                        self._emit(JobEvent(kind, "done", label=req.label, message="nothing to do"))
+                        self._emit(JobEvent(kind, JobState.DONE, label=req.label, message="nothing to do"))
                         continue
                     with self._cond:
                         if self._closed:
@@ -680,7 +699,7 @@ class JobManager:
                     status = result.get("status", "done") if isinstance(result, dict) else "done"
                     if spec.on_done is not None:
                         spec.on_done(result)
-                    what = "cancelled" if status == "cancelled" else "done"
+                    what = JobState.CANCELLED if status == "cancelled" else JobState.DONE
                     self._emit(JobEvent(job.kind, what, job.job_id, spec.label, str(status)))
                 else:
                     if isinstance(exc, BrokenProcessPool):
@@ -691,7 +710,7 @@ class JobManager:
                     log.error("%s", text)
                     if spec.on_error is not None:
                         spec.on_error(text)
-                    self._emit(JobEvent(job.kind, "failed", job.job_id, spec.label, text))
+                    self._emit(JobEvent(job.kind, JobState.FAILED, job.job_id, spec.label, text))
             except Exception:  # noqa: BLE001
                 log.exception("completion callback of %s job %s failed", job.kind, job.job_id)
 
@@ -700,7 +719,7 @@ class JobManager:
 
         while True:
             try:
-                job_id, message = self._queue.get(timeout=0.2)
+                relayed: Relayed = self._queue.get(timeout=0.2)
             except queue_module.Empty:
                 if self._closed:
                     return
@@ -708,13 +727,13 @@ class JobManager:
             except (EOFError, OSError, BrokenPipeError):  # the Manager is gone: shut down
                 return
             with self._cond:
-                job = self._jobs.get(job_id)
+                job = self._jobs.get(relayed.job_id)
             if job is None or job.spec.on_message is None:
                 continue
             with job.lock:
                 if job.finished:
                     continue
                 try:
-                    job.spec.on_message(message)
+                    job.spec.on_message(relayed.message)
                 except Exception:  # noqa: BLE001
-                    log.exception("message callback of %s job %s failed", job.kind, job_id)
+                    log.exception("message callback of %s job %s failed", job.kind, relayed.job_id)

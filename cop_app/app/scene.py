@@ -1,7 +1,7 @@
 """The 3-D view: trajectories, markers, sensitivity tube, observability colouring, the flying quadrotor.
 
 Drawing only: every method takes results that the workers computed
-(:func:`cop_app.app.workers.trajectory_payload`) and turns them into viser scene nodes. Frames:
+(:class:`cop_app.app.messages.Trajectory`) and turns them into viser scene nodes. Frames:
 world z up (docs/DESIGN.md §1); the quadrotor mesh (``static/quadrotor.glb``, body frame x forward,
 z up) is posed by the flown state, position ``r`` [m] and quaternion ``q_wxyz`` body→world, which
 is also viser's convention.
@@ -25,6 +25,7 @@ import time
 import numpy as np
 import viser
 
+from cop_app.app.messages import Trajectory
 from cop_app.config import data_dir
 from cop_app.evaluation.plots import kind_color, kind_label
 from cop_app.planning import tchebycheff as tch
@@ -187,8 +188,9 @@ class SceneView:
     def __init__(self, server: viser.ViserServer):
         self.server = server
         self.curves: dict[str, viser.LineSegmentsHandle] = {}
-        """Curve handle per trajectory name (what is drawn, for tests)."""
-        self._drawn: dict[str, int] = {}
+        """Curve handle per trajectory name, for those shown at least once (what is drawn, for tests)."""
+        self._drawn: dict[str, tuple[int, float]] = {}
+        """(trajectory serial, line width) each curve was drawn with."""
         self.selected: str | None = None
         """The trajectory whose overlays (tube, λ_min colour, flights) are drawn."""
         self._selected_key: tuple | None = None
@@ -210,6 +212,9 @@ class SceneView:
         self.pareto_callbacks: dict[str, object] = {}
         """The click callback of each Pareto sphere (what a click on it runs; for tests)."""
         self._pareto_key: tuple | None = None
+        """What the inset was drawn for, but the selection (:attr:`_pareto_selected`)."""
+        self._pareto_selected: str | None = None
+        self._pareto_inputs: dict = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.docked_width_px = 0
@@ -367,17 +372,39 @@ class SceneView:
             tuple(origin),
             tuple(np.round(utopia, 9)),
             tuple(np.round(nadir, 9)),
-            selected,
             tuple(sorted((n, tuple(np.round(F, 9))) for n, F in points.items())),
             tuple(sorted(infeasible)),
         )
         if key == self._pareto_key:
+            if selected != self._pareto_selected:  # only the selection moved: two spheres and the label
+                previous, self._pareto_selected = self._pareto_selected, selected
+                with self.server.atomic():
+                    for name in {previous, selected} & set(points):
+                        self._pareto_sphere(name)
+                    self._pareto_label()
             return
-        self._pareto_key = key
+        self._pareto_key, self._pareto_selected = key, selected
         for h in self.pareto.values():
             h.remove()
         self.pareto.clear()
         self.pareto_callbacks.clear()
+        self._pareto_inputs = {
+            "origin": origin,
+            "utopia": np.asarray(utopia, float),
+            "span": span,
+            "points": dict(points),
+            "dominated": dict(zip(points, tch.dominators(list(points.values())), strict=True)),
+            "infeasible": frozenset(infeasible),
+            "on_select": on_select,
+        }
+        with self.server.atomic():
+            self._pareto_frame(origin)
+            for name in points:
+                self._pareto_sphere(name)
+            self._pareto_label()
+
+    def _pareto_frame(self, origin: np.ndarray) -> None:
+        """The inset's axes from utopia, the fainter unit cube, the axis labels and the title."""
         scene = self.server.scene
         e = np.eye(3) * PARETO_SIZE
         axes = np.stack([np.zeros((3, 3)), e], axis=1) + origin  # the three axes from utopia
@@ -392,64 +419,77 @@ class SceneView:
             (e[0] + e[2], e[0] + e[1] + e[2]),
             (e[1] + e[2], e[0] + e[1] + e[2]),
         ]
-        with self.server.atomic():
-            self.pareto["_axes"] = scene.add_line_segments(
-                "/pareto/axes", axes.astype(np.float32), (60, 60, 60), thickness=2.5, thickness_units="screen"
+        self.pareto["_axes"] = scene.add_line_segments(
+            "/pareto/axes", axes.astype(np.float32), (60, 60, 60), thickness=2.5, thickness_units="screen"
+        )
+        self.pareto["_cube"] = scene.add_line_segments(
+            "/pareto/cube",
+            (np.array(far) + origin).astype(np.float32),
+            (200, 200, 205),
+            thickness=1.0,
+            thickness_units="screen",
+        )
+        for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
+            pos = origin + 1.12 * e[i]
+            self.pareto[f"_label{i}"] = scene.add_label(
+                f"/pareto/axis{i}", text, position=tuple(pos), font_screen_scale=0.8
             )
-            self.pareto["_cube"] = scene.add_line_segments(
-                "/pareto/cube",
-                (np.array(far) + origin).astype(np.float32),
-                (200, 200, 205),
-                thickness=1.0,
-                thickness_units="screen",
-            )
-            for i, text in enumerate(("F_Π", "F_Θ", "F_E2LOG")):
-                pos = origin + 1.12 * e[i]
-                self.pareto[f"_label{i}"] = scene.add_label(
-                    f"/pareto/axis{i}", text, position=tuple(pos), font_screen_scale=0.8
-                )
-            self.pareto["_title"] = scene.add_label(
-                "/pareto/title",
-                "Pareto (utopia 0, nadir 1): click",
-                position=tuple(origin - np.array([0.0, 0.0, 0.12])),
-                anchor="top-left",
-                font_screen_scale=0.8,
-            )
-            dominated = dict(zip(points, tch.dominators(list(points.values())), strict=True))
-            for name, F in points.items():
-                u = np.clip((np.asarray(F) - np.asarray(utopia)) / span, -0.1, 1.5)
-                is_sel = name == selected
-                colour = (170, 170, 170) if name in infeasible else hex_rgb(kind_color(name))
-                h = scene.add_icosphere(
-                    f"/pareto/{name}",
-                    radius=PARETO_SIZE * (0.075 if is_sel else 0.05),
-                    color=colour,
-                    subdivisions=2,
-                    wireframe=bool(dominated[name]),  # dominated by another point: hollow, as in the scatter
-                    position=tuple(origin + PARETO_SIZE * u),
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
+        self.pareto["_title"] = scene.add_label(
+            "/pareto/title",
+            "Pareto (utopia 0, nadir 1): click",
+            position=tuple(origin - np.array([0.0, 0.0, 0.12])),
+            anchor="top-left",
+            font_screen_scale=0.8,
+        )
 
-                def select(_event=None, name=name):
-                    on_select(name)
+    def _pareto_position(self, name: str) -> np.ndarray:
+        """World position [m] of point ``name`` in the inset."""
+        p = self._pareto_inputs
+        u = np.clip((np.asarray(p["points"][name]) - p["utopia"]) / p["span"], -0.1, 1.5)
+        return p["origin"] + PARETO_SIZE * u
 
-                h.on_click(select)
-                self.pareto[name] = h
-                self.pareto_callbacks[name] = select
-            if selected in points:
-                u = np.clip((np.asarray(points[selected]) - np.asarray(utopia)) / span, -0.1, 1.5)
-                self.pareto["_selected"] = scene.add_label(
-                    "/pareto/selected-label",
-                    kind_label(selected),
-                    position=tuple(origin + PARETO_SIZE * u + np.array([0.0, 0.0, PARETO_SIZE * 0.09])),
-                    anchor="bottom-center",
-                    font_screen_scale=0.85,
-                )
+    def _pareto_sphere(self, name: str) -> None:
+        """The clickable sphere of point ``name`` (larger when selected; replaces the old one)."""
+        p = self._pareto_inputs
+        colour = (170, 170, 170) if name in p["infeasible"] else hex_rgb(kind_color(name))
+        h = self.server.scene.add_icosphere(
+            f"/pareto/{name}",
+            radius=PARETO_SIZE * (0.075 if name == self._pareto_selected else 0.05),
+            color=colour,
+            subdivisions=2,
+            wireframe=bool(p["dominated"][name]),  # dominated by another point: hollow, as in the scatter
+            position=tuple(self._pareto_position(name)),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+
+        def select(_event=None, name=name):
+            p["on_select"](name)
+
+        h.on_click(select)
+        self.pareto[name] = h
+        self.pareto_callbacks[name] = select
+
+    def _pareto_label(self) -> None:
+        """The selected point's name above its sphere (removed when it is not in the inset)."""
+        selected = self._pareto_selected
+        if selected not in self._pareto_inputs["points"]:
+            old = self.pareto.pop("_selected", None)
+            if old is not None:
+                old.remove()
+            return
+        self.pareto["_selected"] = self.server.scene.add_label(
+            "/pareto/selected-label",
+            kind_label(selected),
+            position=tuple(self._pareto_position(selected) + np.array([0.0, 0.0, PARETO_SIZE * 0.09])),
+            anchor="bottom-center",
+            font_screen_scale=0.85,
+        )
 
     # ------------------------------------------------------------------ curves
-    def draw_curves(self, trajectories: dict[str, dict], shown: set[str], selected: str | None) -> None:
-        """One curve per trajectory; visible if shown or selected. Unknown curves are removed.
+    def draw_curves(self, trajectories: dict[str, Trajectory], shown: set[str], selected: str | None) -> None:
+        """One curve per trajectory, visible if shown or selected; created when first visible (a
+        hundred hidden curves cost every new tab megabytes). Unknown curves are removed.
 
         The camera's framing (:meth:`view_bounds`) grows to include every curve drawn."""
         for name in list(self.curves):
@@ -459,10 +499,12 @@ class SceneView:
         for name, traj in trajectories.items():
             # the selected trajectory is drawn by its λ_min overlay when that is on (one wide line, not two)
             visible = (name in shown or name == selected) and not (name == selected and self.show_lambda)
+            if not visible and name not in self.curves:
+                continue  # never shown yet: no scene node (a new tab would download every hidden curve)
             width = 3.5 if name == selected else 2.0
-            key = id(traj), width
+            key = traj.serial, width
             if self._drawn.get(name) != key:
-                r = np.asarray(traj["r"])
+                r = np.asarray(traj.r)
                 self.curves[name] = self.server.scene.add_line_segments(
                     f"/trajectories/{name}",
                     segments(r[_decimate(len(r))]),
@@ -475,7 +517,7 @@ class SceneView:
             elif self.curves[name].visible != visible:
                 self.curves[name].visible = visible
         if trajectories:
-            rs = np.concatenate([np.asarray(t["r"], float) for t in trajectories.values()])
+            rs = np.concatenate([np.asarray(t.r, float) for t in trajectories.values()])
             bounds = rs.min(axis=0), rs.max(axis=0)
             old = self._curve_bounds
             if old is None or np.any(bounds[0] < old[0] - 1e-9) or np.any(bounds[1] > old[1] + 1e-9):
@@ -485,9 +527,16 @@ class SceneView:
                 if self._bounds is not None:
                     self._set_initial_camera()
 
-    def draw_selected(self, name: str | None, traj: dict | None) -> None:
+    def draw_selected(self, name: str | None, traj: Trajectory | None) -> None:
         """Overlays of the selected trajectory and the quadrotor flying it."""
-        key = (name, id(traj), self.show_tube, self.show_lambda, self.show_flights, self.tube_level)
+        key = (
+            name,
+            None if traj is None else traj.serial,
+            self.show_tube,
+            self.show_lambda,
+            self.show_flights,
+            self.tube_level,
+        )
         if key == self._selected_key:
             return
         self._selected_key = key
@@ -500,12 +549,12 @@ class SceneView:
                 self._anim = None
             self.quad.visible = False
             return
-        r = np.asarray(traj["r"], float)
-        t = np.asarray(traj["t"], float)
+        r = np.asarray(traj.r, float)
+        t = np.asarray(traj.t, float)
         idx = _decimate(len(r))
         # observability colour per E2LOG window, sampled at each segment's start time
-        norm, _, _ = lambda_scale(traj["lambda_min"])
-        tw = np.asarray(traj["t_windows"], float)
+        norm, _, _ = lambda_scale(traj.lambda_min)
+        tw = np.asarray(traj.t_windows, float)
         window = np.clip(np.searchsorted(tw, t[idx[:-1]], side="right") - 1, 0, max(len(tw) - 1, 0))
         colours = viridis(norm[window] if len(norm) else np.zeros(len(window)))
         scene.add_line_segments(
@@ -516,7 +565,7 @@ class SceneView:
             thickness_units="screen",
             visible=self.show_lambda,
         )
-        radius = np.asarray(traj["pi_norm"], float) * self.tube_level
+        radius = np.asarray(traj.pi_norm, float) * self.tube_level
         tube_rgb = np.array(_lighten(hex_rgb(kind_color(name)), 0.45), np.uint8)
         segs, capped = tube_segments(r, radius, max_radius=TUBE_MAX_RADIUS_M, return_capped=True)
         self.tube_capped = int(np.sum(radius > TUBE_MAX_RADIUS_M))
@@ -529,7 +578,7 @@ class SceneView:
             thickness_units="screen",
             visible=self.show_tube,
         )
-        mc = np.asarray(traj["mc_r"], float)
+        mc = np.asarray(traj.mc_r, float)
         coarse = _decimate(len(r), FLIGHT_SEGMENTS)
         flights = [segments(f[coarse]) for f in mc] or [np.zeros((1, 2, 3), np.float32)]
         scene.add_line_segments(
@@ -541,7 +590,7 @@ class SceneView:
             visible=self.show_flights and len(mc) > 0,
         )
         with self._lock:
-            self._anim = {"t": t, "r": r, "q": np.asarray(traj["q_wxyz"], float)}
+            self._anim = {"t": t, "r": r, "q": np.asarray(traj.q_wxyz, float)}
             self.time_s = min(self.time_s, float(t[-1]))
         self._pose(self.time_s)
         self.quad.visible = True
@@ -600,4 +649,4 @@ class SceneView:
                 try:
                     self.on_tick(t_s)
                 except Exception:  # noqa: BLE001 - a closed client must not stop the animation
-                    pass
+                    log.debug("the animation tick callback failed", exc_info=True)

@@ -147,7 +147,7 @@ class Drawer:
             try:
                 client.add_notification("COP Studio: error", error, color="red", auto_close_seconds=20.0)
             except Exception:  # noqa: BLE001 - the client may just have left
-                pass
+                log.debug("notifying client %s of the error failed", client.client_id, exc_info=True)
 
 
 def build_app(
@@ -279,7 +279,7 @@ def serve(
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
-        pass
+        log.info("COP Studio: stopping")
     finally:
         signal.signal(signal.SIGTERM, previous)
         app.stop()

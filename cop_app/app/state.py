@@ -17,9 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cop_app.app.messages import Trajectory, next_serial
 from cop_app.config import Preset
 from cop_app.evaluation.plots import sort_kinds
 from cop_app.planning.pipeline import COP_WEIGHTS, STAGES, PlanResult, StageResult
+from cop_app.vocabulary import JobState
 
 RHO_LOG10_RANGE = (-4.0, -2.0)
 """ρ slider range in log10 units: ρ ∈ [1e-4, 1e-2] (docs/DESIGN.md §6)."""
@@ -73,11 +75,15 @@ class StageProgress:
 class JobStatus:
     """What the job manager reported last for one job kind."""
 
-    state: str = "idle"
-    """idle, queued, running, done, cancelled, failed."""
+    state: JobState = JobState.IDLE
+    """What :mod:`cop_app.app.jobs` reported last (queued, started, done, failed, cancelled,
+    superseded), or running once the worker said which item it works on (``message``)."""
     message: str = ""
     started_at: float = 0.0
     """``time.monotonic()`` when the job kind last started (the status shows the elapsed time)."""
+
+    def __post_init__(self) -> None:
+        self.state = JobState(self.state)
 
 
 @dataclass
@@ -102,10 +108,12 @@ class AppState:
     stages: dict[str, StageResult] = field(default_factory=dict)
     points: dict[str, StageResult] = field(default_factory=dict)
     """User points by name ``point-<id>``."""
-    trajectories: dict[str, dict] = field(default_factory=dict)
-    """Nominal flight per trajectory name (``workers.trajectory_payload``)."""
+    trajectories: dict[str, Trajectory] = field(default_factory=dict)
+    """Nominal flight per trajectory name (set with :meth:`set_trajectory`)."""
     evaluations: dict[str, dict] = field(default_factory=dict)
-    """``evaluation.summary`` payload per trajectory name."""
+    """``evaluation.summary`` payload per trajectory name (set with :meth:`set_evaluation`)."""
+    evaluation_serials: dict[str, int] = field(default_factory=dict)
+    """A number unique in this process per evaluation payload: the plots' redraw key."""
 
     selected: str | None = None
     selected_by_user: bool = False
@@ -157,6 +165,17 @@ class AppState:
     def missing_evaluations(self) -> dict[str, np.ndarray]:
         """Decision vectors of compared trajectories without an evaluation yet."""
         return {n: self.result_of(n).z for n in self.compared() if n not in self.evaluations}
+
+    def set_trajectory(self, name: str, payload: dict | Trajectory) -> Trajectory:
+        """Keep the nominal flight of ``name`` (a worker's or the store's payload dict, or typed)."""
+        traj = payload if isinstance(payload, Trajectory) else Trajectory.from_payload(payload)
+        self.trajectories[name] = traj
+        return traj
+
+    def set_evaluation(self, name: str, payload: dict) -> None:
+        """Keep the ``evaluation.summary`` payload of ``name``, with a fresh serial."""
+        self.evaluations[name] = payload
+        self.evaluation_serials[name] = next_serial()
 
     def touch(self) -> None:
         self.version += 1

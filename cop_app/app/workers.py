@@ -2,8 +2,9 @@
 
 Each runs in a process of the job manager's spawn-context pool (:mod:`cop_app.app.jobs`), which
 calls it as ``fn(*args, cancel=cancel, emit=emit)``: ``cancel()`` is true once the user pressed
-Cancel (cooperative: passed on to the optimiser), ``emit(message)`` relays a tuple to the server
-(progress, and each partial result as soon as it exists). Workers never write the result store:
+Cancel (cooperative: passed on to the optimiser), ``emit(message)`` relays a
+:data:`~cop_app.app.messages.WorkerMessage` to the server (progress, and each partial result as
+soon as it exists). Workers never write the result store:
 they return (and emit) payloads, and the server process stores them.
 
 A :class:`MemoryStore` stands in for the store inside a worker: it answers ``pipeline.plan`` and
@@ -18,11 +19,19 @@ from collections.abc import Callable
 
 import numpy as np
 
+from cop_app.app.messages import (
+    EvaluationReady,
+    EvaluationStarted,
+    Progress,
+    StageFinished,
+    TrajectoryReady,
+    WorkerMessage,
+)
 from cop_app.config import Preset, preset_from_dict
 from cop_app.planning import pipeline
 from cop_app.planning.optimize import Cancelled
 
-Emit = Callable[[tuple], None]
+Emit = Callable[[WorkerMessage], None]
 
 MC_FLIGHTS = 5
 """Perturbed flights drawn around each trajectory (the first of the evaluation's seeded draws)."""
@@ -70,13 +79,16 @@ def _throttled(emit: Emit) -> Callable[[str, int, float], None]:
         now = time.monotonic()
         if evaluation_index == -1 or now - last.get(stage, 0.0) >= PROGRESS_INTERVAL_S:
             last[stage] = now
-            emit(("progress", stage, int(evaluation_index), float(cost)))
+            emit(Progress(stage, int(evaluation_index), float(cost)))
 
     return progress
 
 
 def trajectory_payload(problem: Preset, z) -> dict:
     """What the 3-D view draws of one trajectory: its nominal flight and a few perturbed flights.
+
+    The server reads it as a :class:`~cop_app.app.messages.Trajectory` (``from_payload``); the
+    dict is what crosses the process boundary and what the store keeps.
 
     Returns:
         ``t`` (N+1,) s; ``r`` (N+1, 3) m and ``q_wxyz`` (N+1, 4) body→world of the nominal closed
@@ -132,9 +144,9 @@ def warmup(problem_dict: dict, *, cancel, emit) -> dict:
 def run_plan(problem_dict: dict, cached_stages: dict, have_trajectories: list, *, cancel, emit) -> dict:
     """The whole pipeline for one problem (``pipeline.plan``), answering known stages from memory.
 
-    Emits ``("progress", stage, evaluation, cost)``, ``("stage", name, payload)`` for every stage
-    finished here (cancelled stages excluded) and ``("trajectory", name, payload)`` for every
-    stage without a trajectory in ``have_trajectories``.
+    Emits :class:`~cop_app.app.messages.Progress`, a ``StageFinished`` for every stage finished
+    here (cancelled stages excluded) and a ``TrajectoryReady`` for every stage without a
+    trajectory in ``have_trajectories``.
 
     Returns:
         ``{"status": "done" | "cancelled", "stages": {name: payload}, "trajectories": {...},
@@ -150,11 +162,11 @@ def run_plan(problem_dict: dict, cached_stages: dict, have_trajectories: list, *
         if payload["result"]["status"] == "cancelled":
             return
         new_stages[name] = payload
-        emit(("stage", name, payload))
+        emit(StageFinished(name, payload))
         if name not in have:
             trajectories[name] = trajectory_payload(problem, payload["result"]["z"])
             have.add(name)
-            emit(("trajectory", name, trajectories[name]))
+            emit(TrajectoryReady(name, trajectories[name]))
 
     memory = MemoryStore(stages=cached_stages, on_stage=finished)
     t0 = time.perf_counter()
@@ -211,21 +223,21 @@ def run_point(problem_dict: dict, plan_stages: dict, user_points: list, weights,
 
 
 def run_trajectories(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
-    """Trajectories (:func:`trajectory_payload`) of ``items`` (name -> z); emits each one."""
+    """Trajectories (:func:`trajectory_payload`) of ``items`` (name -> z); emits each one (``TrajectoryReady``)."""
     problem = preset_from_dict(problem_dict)
     out = {}
     for name, z in items.items():
         if cancel():
             return {"status": "cancelled", "trajectories": out}
         out[name] = trajectory_payload(problem, z)
-        emit(("trajectory", name, out[name]))
+        emit(TrajectoryReady(name, out[name]))
     return {"status": "done", "trajectories": out}
 
 
 def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
     """``evaluation.summary`` (tracking at every level, EKF estimation) of ``items`` (name -> z).
 
-    Emits ``("evaluation", name, payload)`` as each one finishes; checks ``cancel`` in between.
+    Emits ``EvaluationStarted`` and ``EvaluationReady`` for each one; checks ``cancel`` in between.
     """
     from cop_app.evaluation import (
         monte_carlo as evaluation,  # workers only: the server never imports the EKF and scipy.stats
@@ -237,9 +249,9 @@ def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
     for name, z in items.items():
         if cancel():
             return {"status": "cancelled", "evaluations": out}
-        emit(("started", name))
+        emit(EvaluationStarted(name))
         out[name] = evaluation.summary(problem, np.asarray(z, dtype=float), target)
-        emit(("evaluation", name, out[name]))
+        emit(EvaluationReady(name, out[name]))
     return {"status": "done", "evaluations": out}
 
 

@@ -1,4 +1,4 @@
-"""Measure the dashboard's latency targets with a real headless browser: ``python -m cop_app.app.measure``.
+"""Measure the dashboard's latency targets with a real headless browser: ``python scripts/measure_dashboard.py``.
 
 Targets (COP Studio issues): page load to interactive ≤ 3 s, and server start to interactive page
 ≤ 5 s, with a cached preset; a second tab or a reload lists the stored points ≤ 2 s after it opens;
@@ -18,7 +18,9 @@ request, with the UI responsive meanwhile.
 5. *New point*: Compute point, until its row is in the points table; meanwhile the time slider is
    scrubbed again and again, and the round trip (browser → server → the clock text) is timed.
 
-Uses Debian's ``/usr/bin/chromium`` through Playwright (never ``playwright install``).
+Uses Debian's chromium through Playwright (never ``playwright install``): ``--chromium PATH``, else
+``$COP_STUDIO_CHROMIUM``, else ``/usr/bin/chromium``. The browser tests launch it the same way
+(:func:`launch_browser`, :data:`CHROMIUM_ARGS`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
-CHROMIUM = "/usr/bin/chromium"
+DEFAULT_CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ENV = "COP_STUDIO_CHROMIUM"
 CHROMIUM_ARGS = [
     "--headless=new",
     "--no-sandbox",
@@ -56,36 +59,55 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait(predicate, timeout: float, what: str, poll: float = 0.005) -> float:
-    """Seconds until ``predicate()`` is true (polled), or raise."""
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < timeout:
-        if predicate():
-            return time.perf_counter() - t0
-        time.sleep(poll)
-    raise TimeoutError(f"{what}: not within {timeout} s")
+def chromium_path(option: str | None = None) -> str:
+    """The chromium to launch: ``option``, else ``$COP_STUDIO_CHROMIUM``, else ``/usr/bin/chromium``."""
+    return option or os.environ.get(CHROMIUM_ENV) or DEFAULT_CHROMIUM
 
 
-def _text(page) -> str:
-    return page.evaluate("() => document.body.innerText")
+def launch_browser(playwright, user_data_dir: str, executable: str | None = None, extra_args=(), **options):
+    """A headless persistent Chromium context with :data:`CHROMIUM_ARGS` and ``extra_args``
+    (``options``: Playwright's, e.g. ``viewport``, ``accept_downloads``)."""
+    return playwright.chromium.launch_persistent_context(
+        user_data_dir,
+        executable_path=chromium_path(executable),
+        args=[*CHROMIUM_ARGS, *extra_args],
+        headless=True,
+        **options,
+    )
+
+
+def _points(studio) -> list[str]:
+    with studio.state.lock:
+        return list(studio.state.points)
 
 
 def warm_up(preset: str, store: str, workers: int) -> dict:
-    """Plan the preset and compute two points into the store (untimed preparation)."""
+    """Plan the preset and compute two points into the store (untimed preparation).
+
+    A plan or point job that fails ends the preparation with its error (no second attempt).
+    """
     from cop_app.app.controller import Studio
 
     t0 = time.perf_counter()
     studio = Studio(preset, workers=workers, store=store)
     try:
-        if studio.state.plan is None:
+        with studio.state.lock:
+            planned = studio.state.plan is not None
+        if not planned:
             studio.request_plan()
             studio.jobs.wait_idle(3600)
         for w in ((0.6, 0.2, 0.2), (0.2, 0.2, 0.6)):
-            if len(studio.state.points) < 2:
-                studio.request_point(w, 1e-4)
-                studio.jobs.wait_idle(600)
+            before = _points(studio)
+            if len(before) >= 2:
+                break
+            if not studio.request_point(w, 1e-4) or not studio.jobs.wait_idle(600):
+                break  # refused (no plan) or still running after 600 s
+            if _points(studio) == before:
+                break  # the job failed: its error is reported below
         studio.jobs.wait_idle(600)
-        return {"seconds": time.perf_counter() - t0, "points": list(studio.state.points), "error": studio.state.error}
+        with studio.state.lock:
+            error = studio.state.error
+        return {"seconds": time.perf_counter() - t0, "points": _points(studio), "error": error}
     finally:
         studio.close()
 
@@ -339,9 +361,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--store", help="result store (default: a temporary file)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--chromium", help=f"the chromium executable (default: ${CHROMIUM_ENV}, else {DEFAULT_CHROMIUM})"
+    )
     args = parser.parse_args(argv)
-    if not Path(CHROMIUM).exists():
-        print(f"error: {CHROMIUM} is missing (apt install chromium)", file=sys.stderr)
+    chromium = chromium_path(args.chromium)
+    if not Path(chromium).exists():
+        print(f"error: --chromium: {chromium} is missing (apt install chromium, or pass --chromium)", file=sys.stderr)
         return 2
     from playwright.sync_api import sync_playwright
 
@@ -349,14 +375,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.store is None:
             args.store = os.path.join(stack.enter_context(tempfile.TemporaryDirectory()), "store.sqlite")
         prep = warm_up(args.preset, args.store, args.workers)
-        print(f"warm-up (untimed): {prep['seconds']:.1f} s, cached points {prep['points']} {prep['error']}")
+        print(f"warm-up (untimed): {prep['seconds']:.1f} s, {len(prep['points'])} cached points {prep['error']}")
         pw = stack.enter_context(sync_playwright())
-        context = pw.chromium.launch_persistent_context(
-            stack.enter_context(tempfile.TemporaryDirectory()),
-            executable_path=CHROMIUM,
-            args=CHROMIUM_ARGS,
-            headless=True,
-            viewport={"width": 1600, "height": 1000},
+        context = launch_browser(
+            pw, stack.enter_context(tempfile.TemporaryDirectory()), chromium, viewport={"width": 1600, "height": 1000}
         )
         stack.callback(context.close)
         starts = [measure_start(context, args.preset, args.store, args.workers) for _ in range(args.repeats)]
