@@ -36,13 +36,14 @@ BROWSER_MARKS = [pytest.mark.browser, needs_chromium]
 """``pytestmark`` of a module whose every test drives the browser."""
 
 
-def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
-    """Poll ``predicate()`` every 20 ms until it is true; fail the test after ``timeout`` s."""
+def wait_for(predicate, timeout: float = 30.0, what: str = "condition", poll_s: float = 0.02) -> None:
+    """Poll ``predicate()`` every ``poll_s`` until it is true; fail the test after ``timeout`` s
+    (the job and sweep tests use it too)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
             return
-        time.sleep(0.02)
+        time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from browser_helpers import wait_for as poll_until
 
 from cop_app.app.controller import Studio
 from cop_app.app.state import simplex_rescale
@@ -21,12 +22,7 @@ from cop_app.planning.pipeline import SINGLE_STAGES, STAGES
 
 
 def wait_for(predicate, timeout: float = 60.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    poll_until(predicate, timeout, what, poll_s=0.01)  # the shared poll, with this module's defaults
 
 
 @pytest.fixture(scope="module")

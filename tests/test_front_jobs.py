@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from browser_helpers import wait_for as poll_until
 
 from cop_app.app.jobs import JobManager, JobSpec, SweepItem
 from cop_app.planning import front
@@ -26,13 +27,8 @@ def work(key, seconds: float, *, cancel, emit) -> dict:
     return {"status": "done", "key": key, "pid": os.getpid(), "t0": t0, "t1": time.monotonic()}
 
 
-def wait_for(predicate, timeout=60.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+def wait_for(predicate, timeout: float = 60.0, what: str = "condition") -> None:
+    poll_until(predicate, timeout, what, poll_s=0.01)  # the shared poll, with this module's defaults
 
 
 @pytest.fixture

@@ -120,7 +120,7 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
         if _user(event):
             nav.set_mode(MODES[event.target.value])
 
-    on_user_values(aspiration, nav.set_reference)
+    on_user_values(aspiration, lambda index, value: nav.set_reference(index, value))
 
     @reference_button.on_click
     def _(event) -> None:

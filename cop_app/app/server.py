@@ -185,6 +185,36 @@ def build_app(
     except BaseException:
         server.stop()
         raise
+    scene, panel_list = _control_panels(server, studio)
+    # Two drawing threads: rebuilding plotly figures (~0.1-1 s) never delays the controls or the scene.
+    fast = Drawer("controls", panel_list, server, studio, notify_errors=True)
+    studio.subscribe(fast.invalidate)  # changes from now on are drawn (the thread starts below)
+    fast.draw_all()  # before the plots panel: a new browser gets the controls ahead of plotly.js (4.8 MB)
+    plots_panel = panels.populate_plots_panel(server, studio.state, studio)
+    front_plots = front_panel.populate_front_plots(server, studio, plots_panel.handles["panel"])  # front
+    slow = Drawer("plots", [plots_panel, front_plots], server, studio)
+    studio.subscribe(slow.invalidate)
+    slow.invalidate(set(plots_panel.parts) | set(front_plots.parts))
+    for drawer in (fast, slow):
+        drawer.start()
+    scene.start()
+    app = App(
+        server=server,
+        studio=studio,
+        scene=scene,
+        panels={p.name: p for p in [*panel_list, plots_panel, front_plots]},
+        port=server.get_port(),
+        host=host,
+        _drawers=[fast, slow],
+        token=token,
+    )
+    log.info("COP Studio at %s (preset %s, %d workers, store %s)", app.url, preset, workers, studio.store.path)
+    return app
+
+
+def _control_panels(server: viser.ViserServer, studio: Studio) -> tuple[SceneView, list[panels.Panel]]:
+    """The theme, the 3-D scene, the docked control panel and its tabs (the scene is the first
+    panel drawn)."""
     server.gui.configure_theme(
         show_share_button=False, control_width="large", brand_color=(31, 119, 180), titlebar_content=None
     )
@@ -216,30 +246,7 @@ def build_app(
         panel_list.append(panels.populate_export_panel(server, state, studio))
     with tabs.add_tab("About"):
         panel_list.append(panels.populate_about_panel(server, state, studio))
-    # Two drawing threads: rebuilding plotly figures (~0.1-1 s) never delays the controls or the scene.
-    fast = Drawer("controls", panel_list, server, studio, notify_errors=True)
-    studio.subscribe(fast.invalidate)  # changes from now on are drawn (the thread starts below)
-    fast.draw_all()  # before the plots panel: a new browser gets the controls ahead of plotly.js (3.5 MB)
-    plots_panel = panels.populate_plots_panel(server, state, studio)
-    front_plots = front_panel.populate_front_plots(server, studio, plots_panel.handles["panel"])  # front
-    slow = Drawer("plots", [plots_panel, front_plots], server, studio)
-    studio.subscribe(slow.invalidate)
-    slow.invalidate(set(plots_panel.parts) | set(front_plots.parts))
-    for drawer in (fast, slow):
-        drawer.start()
-    scene.start()
-    app = App(
-        server=server,
-        studio=studio,
-        scene=scene,
-        panels={p.name: p for p in [*panel_list, plots_panel, front_plots]},
-        port=server.get_port(),
-        host=host,
-        _drawers=[fast, slow],
-        token=token,
-    )
-    log.info("COP Studio at %s (preset %s, %d workers, store %s)", app.url, preset, workers, studio.store.path)
-    return app
+    return scene, panel_list
 
 
 def _is_loopback(host: str) -> bool:

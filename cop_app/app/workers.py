@@ -19,19 +19,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cop_app.app.messages import (
-    EvaluationReady,
-    EvaluationStarted,
-    Progress,
-    StageFinished,
-    TrajectoryReady,
-    WorkerMessage,
-)
+from cop_app.app import messages
 from cop_app.config import Preset, preset_from_dict
 from cop_app.planning import pipeline
 from cop_app.planning.optimize import Cancelled
 
-Emit = Callable[[WorkerMessage], None]
+Emit = Callable[[messages.WorkerMessage], None]
 
 MC_FLIGHTS = 5
 """Perturbed flights drawn around each trajectory (the first of the evaluation's seeded draws)."""
@@ -79,7 +72,7 @@ def _throttled(emit: Emit) -> Callable[[str, int, float], None]:
         now = time.monotonic()
         if evaluation_index == -1 or now - last.get(stage, 0.0) >= PROGRESS_INTERVAL_S:
             last[stage] = now
-            emit(Progress(stage, int(evaluation_index), float(cost)))
+            emit(messages.Progress(stage, int(evaluation_index), float(cost)))
 
     return progress
 
@@ -162,11 +155,11 @@ def run_plan(problem_dict: dict, cached_stages: dict, have_trajectories: list, *
         if payload["result"]["status"] == "cancelled":
             return
         new_stages[name] = payload
-        emit(StageFinished(name, payload))
+        emit(messages.StageFinished(name, payload))
         if name not in have:
             trajectories[name] = trajectory_payload(problem, payload["result"]["z"])
             have.add(name)
-            emit(TrajectoryReady(name, trajectories[name]))
+            emit(messages.TrajectoryReady(name, trajectories[name]))
 
     memory = MemoryStore(stages=cached_stages, on_stage=finished)
     t0 = time.perf_counter()
@@ -230,7 +223,7 @@ def run_trajectories(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
         if cancel():
             return {"status": "cancelled", "trajectories": out}
         out[name] = trajectory_payload(problem, z)
-        emit(TrajectoryReady(name, out[name]))
+        emit(messages.TrajectoryReady(name, out[name]))
     return {"status": "done", "trajectories": out}
 
 
@@ -249,9 +242,9 @@ def run_evaluations(problem_dict: dict, items: dict, *, cancel, emit) -> dict:
     for name, z in items.items():
         if cancel():
             return {"status": "cancelled", "evaluations": out}
-        emit(EvaluationStarted(name))
+        emit(messages.EvaluationStarted(name))
         out[name] = evaluation.summary(problem, np.asarray(z, dtype=float), target)
-        emit(EvaluationReady(name, out[name]))
+        emit(messages.EvaluationReady(name, out[name]))
     return {"status": "done", "evaluations": out}
 
 

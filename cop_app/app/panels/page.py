@@ -41,12 +41,14 @@ PAGE_SCRIPT = """
 
 
 def figure_download_script(tag: str, fmt: str, filename: str) -> str:
-    """JavaScript saving the visible plotly figure whose ``layout.meta`` is ``tag`` as PNG or SVG."""
+    """JavaScript saving the visible plotly figure whose ``layout.meta`` is ``tag`` as PNG or SVG
+    (after loading plotly.js if the tab has not yet, :data:`PLOTLY_LOADER`)."""
     args = json.dumps({"format": fmt, "filename": filename, "scale": 2 if fmt == "png" else 1})
     return (
-        "(() => { const d = [...document.querySelectorAll('.js-plotly-plot')].find("
+        "(() => { const go = () => { const d = [...document.querySelectorAll('.js-plotly-plot')].find("
         f"(e) => e.layout && e.layout.meta === {json.dumps(tag)}); "
-        f"if (d && window.Plotly && !window.Plotly.__copStub) window.Plotly.downloadImage(d, {args}); }})();"
+        f"if (d && window.Plotly) window.Plotly.downloadImage(d, {args}); }}; "
+        "if (window.__copAfterPlotly) window.__copAfterPlotly(go); else go(); })();"
     )
 
 
@@ -57,18 +59,33 @@ PLOTLY_LOADER = """
   const record = (el, data, layout, config) => { calls.set(el, [data, layout, config]); return Promise.resolve(el); };
   window.Plotly = {__copStub: true, react: record, newPlot: record, purge: (el) => { calls.delete(el); }};
   const source = %s;
+  const after = [];
+  let loaded = false;
   const load = () => {
+    if (loaded) return;
+    loaded = true;
     new Function(source)();
-    for (const [el, args] of calls) if (el.isConnected) window.Plotly.react(el, ...args);
+    const drawn = [];
+    for (const [el, args] of calls) if (el.isConnected) drawn.push(window.Plotly.react(el, ...args));
     calls.clear();
+    Promise.all(drawn).finally(() => { for (const fn of after.splice(0)) fn(); });
   };
+  // run fn once plotly.js is there and the figures are drawn (loading it now if it is not)
+  window.__copAfterPlotly = (fn) => { if (loaded && !after.length) fn(); else { after.push(fn); load(); } };
+  // never in the middle of a drag or typing: evaluating plotly.js holds the page's thread for 0.5-3 s
+  let lastInput = -1e9, held = false;
+  for (const type of ["pointerdown", "keydown", "wheel", "input"])
+    window.addEventListener(type, () => { lastInput = performance.now(); held = held || type === "pointerdown"; }, true);
+  window.addEventListener("pointerup", () => { lastInput = performance.now(); held = false; }, true);
   const t0 = performance.now();
+  const whenQuiet = () => {
+    const busy = held || performance.now() - lastInput < %d;
+    if (busy && performance.now() - t0 < %d) setTimeout(whenQuiet, 100);
+    else (window.requestIdleCallback || setTimeout)(load, {timeout: %d});
+  };
   const wait = () => {
-    if (document.querySelector(".cop-points-panel") || performance.now() - t0 > %d) {
-      setTimeout(() => (window.requestIdleCallback || setTimeout)(load, {timeout: %d}), %d);
-    } else {
-      setTimeout(wait, 30);
-    }
+    if (document.querySelector(".cop-points-panel") || performance.now() - t0 > %d) setTimeout(whenQuiet, %d);
+    else setTimeout(wait, 30);
   };
   wait();
 })();
@@ -79,11 +96,16 @@ real library is there. Viser 1.1 would evaluate plotly.js (4.8 MB, 0.5-3 s of th
 thread on two busy cores) and lay out the figures in the same batch as the first controls,
 which kept a new tab's points table hidden behind them."""
 PLOTLY_WAIT_MS = 3000
-"""plotly.js is loaded at the latest this long after it arrived, even if the points table (the
-Pareto tab) was not opened."""
+"""plotly.js is loaded once the points table is in the page, or at the latest this long after
+plotly.js arrived (the Pareto tab was not opened)..."""
 PLOTLY_AFTER_TABLE_MS = 700
-"""...and this long after the points table is in the page, once the page is idle (at most
-PLOTLY_IDLE_MS later): a click or a reload right after the table appears is not held up."""
+"""...not before this long after that (a click or a reload right after the table appears is not
+held up)..."""
+PLOTLY_QUIET_MS = 1000
+"""...nor within this long of the user's last click, key or wheel, nor while a button is held (a
+drag split by a long pause would reach the server as two bursts), unless the user has been busy
+for PLOTLY_FORCE_MS since plotly.js arrived; then when the page is idle (at most PLOTLY_IDLE_MS)."""
+PLOTLY_FORCE_MS = 15000
 PLOTLY_IDLE_MS = 1500
 
 
@@ -98,7 +120,15 @@ def install_deferred_plotly(server: viser.ViserServer) -> None:
     source = (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").read_text(encoding="utf-8")
     gui._websock_interface.queue_message(
         _messages.RunJavascriptMessage(
-            source=PLOTLY_LOADER % (json.dumps(source), PLOTLY_WAIT_MS, PLOTLY_IDLE_MS, PLOTLY_AFTER_TABLE_MS)
+            source=PLOTLY_LOADER
+            % (
+                json.dumps(source),
+                PLOTLY_QUIET_MS,
+                PLOTLY_FORCE_MS,
+                PLOTLY_IDLE_MS,
+                PLOTLY_WAIT_MS,
+                PLOTLY_AFTER_TABLE_MS,
+            )
         )
     )
     gui._setup_plotly_js = True  # viser then sends no second copy

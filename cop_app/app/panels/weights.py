@@ -51,7 +51,7 @@ def populate_weights_panel(server: viser.ViserServer, state: AppState, studio: S
             "Compute point", hint="Minimise the utility with these w and ρ, from the nearest computed point"
         )
 
-    on_user_values(sliders, studio.set_weight)
+    on_user_values(sliders, lambda index, value: studio.set_weight(index, value))  # looked up per call
 
     @rho.on_update
     def _(event) -> None:
