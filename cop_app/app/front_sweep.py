@@ -238,6 +238,24 @@ class FrontSweep:
             self.jobs.reorder_sweep(front.nearest_first(self.plan.grid, weights))
 
 
+@dataclass(frozen=True, eq=False)
+class _SweptFor:
+    """What the last sweep was started for: the plan object itself (held, so that it cannot be
+    confused with a later plan the way a reused ``id()`` could), the step and ρ."""
+
+    problem_key: str
+    plan: object
+    step: float
+    rho: float
+
+    def same(self, other: _SweptFor | None) -> bool:
+        return (
+            other is not None
+            and other.plan is self.plan
+            and (other.problem_key, other.step, other.rho) == (self.problem_key, self.step, self.rho)
+        )
+
+
 class FrontNavigator:
     """The dashboard's front: sweep after a plan, hypervolume history, nearest point, reference points.
 
@@ -264,7 +282,7 @@ class FrontNavigator:
         """(number of feasible points, hypervolume) after each change of the computed set."""
         self.status: SweepStatus | None = None
         self.nearest_lookup_s: float = float("nan")
-        self._swept_for: tuple | None = None
+        self._swept_for: _SweptFor | None = None
         self._meta: dict[str, dict[int, dict]] = {}
         self._lock = threading.RLock()
         self._last_nearest = -1e9
@@ -287,11 +305,11 @@ class FrontNavigator:
         s = self.studio.state
         with s.lock:
             plan, rho = s.plan, s.rho
-            ident = (s.problem_key, id(plan), self.step, round(rho, 12))
+            ident = _SweptFor(s.problem_key, plan, self.step, round(rho, 12))
         if plan is None or not self.studio._compiled(plan.preset):
             return
         with self._lock:
-            if self._swept_for == ident:
+            if ident.same(self._swept_for):
                 return
             self._swept_for = ident
         try:
@@ -307,7 +325,7 @@ class FrontNavigator:
         s = self.studio.state
         with s.lock:
             plan, weights, rho = s.plan, s.weights, s.rho
-            self._swept_for = (s.problem_key, id(plan), self.step, round(rho, 12))
+            self._swept_for = _SweptFor(s.problem_key, plan, self.step, round(rho, 12))
         if plan is None:
             return None
         self.status = self.sweep.start(
