@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from browser_helpers import wait_for as poll_until
 
 from cop_app.app.controller import Studio
 from cop_app.app.state import simplex_rescale
@@ -21,12 +22,7 @@ from cop_app.planning.pipeline import SINGLE_STAGES, STAGES
 
 
 def wait_for(predicate, timeout: float = 60.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    poll_until(predicate, timeout, what, poll_s=0.01)  # the shared poll, with this module's defaults
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +62,9 @@ def test_plan_reaches_state_store_and_trajectories(studio):
     assert set(s.trajectories) >= set(STAGES)  # every stage has its nominal flight for the 3-D view
     traj = s.trajectories["cop"]
     n = s.problem.steps + 1
-    assert traj["r"].shape == (n, 3) and traj["q_wxyz"].shape == (n, 4) and traj["pi_norm"].shape == (n,)
-    np.testing.assert_allclose(traj["r"][0], s.problem.trajectory.start[:3], atol=1e-12)
-    assert np.linalg.norm(traj["r"][-1] - s.target[:3]) < 0.05
+    assert traj.r.shape == (n, 3) and traj.q_wxyz.shape == (n, 4) and traj.pi_norm.shape == (n,)
+    np.testing.assert_allclose(traj.r[0], s.problem.trajectory.start[:3], atol=1e-12)
+    assert np.linalg.norm(traj.r[-1] - s.target[:3]) < 0.05
     for name in STAGES:
         assert studio.store.get_stage(s.problem_key, name) is not None
         assert studio.store.get_blob(s.problem_key, f"traj-{name}") is not None

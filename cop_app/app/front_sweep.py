@@ -27,6 +27,7 @@ import numpy as np
 
 from cop_app.app import workers as worker_fns
 from cop_app.app.jobs import JobManager, JobSpec, SweepItem, SweepStatus
+from cop_app.app.messages import EvaluationReady, WorkerMessage
 from cop_app.config import PresetError, preset_from_dict
 from cop_app.planning import front, pipeline
 from cop_app.planning.optimize import Cancelled
@@ -237,6 +238,24 @@ class FrontSweep:
             self.jobs.reorder_sweep(front.nearest_first(self.plan.grid, weights))
 
 
+@dataclass(frozen=True, eq=False)
+class _SweptFor:
+    """What the last sweep was started for: the plan object itself (held, so that it cannot be
+    confused with a later plan the way a reused ``id()`` could), the step and ρ."""
+
+    problem_key: str
+    plan: object
+    step: float
+    rho: float
+
+    def same(self, other: _SweptFor | None) -> bool:
+        return (
+            other is not None
+            and other.plan is self.plan
+            and (other.problem_key, other.step, other.rho) == (self.problem_key, self.step, self.rho)
+        )
+
+
 class FrontNavigator:
     """The dashboard's front: sweep after a plan, hypervolume history, nearest point, reference points.
 
@@ -263,7 +282,7 @@ class FrontNavigator:
         """(number of feasible points, hypervolume) after each change of the computed set."""
         self.status: SweepStatus | None = None
         self.nearest_lookup_s: float = float("nan")
-        self._swept_for: tuple | None = None
+        self._swept_for: _SweptFor | None = None
         self._meta: dict[str, dict[int, dict]] = {}
         self._lock = threading.RLock()
         self._last_nearest = -1e9
@@ -286,11 +305,11 @@ class FrontNavigator:
         s = self.studio.state
         with s.lock:
             plan, rho = s.plan, s.rho
-            ident = (s.problem_key, id(plan), self.step, round(rho, 12))
+            ident = _SweptFor(s.problem_key, plan, self.step, round(rho, 12))
         if plan is None or not self.studio._compiled(plan.preset):
             return
         with self._lock:
-            if self._swept_for == ident:
+            if ident.same(self._swept_for):
                 return
             self._swept_for = ident
         try:
@@ -306,7 +325,7 @@ class FrontNavigator:
         s = self.studio.state
         with s.lock:
             plan, weights, rho = s.plan, s.weights, s.rho
-            self._swept_for = (s.problem_key, id(plan), self.step, round(rho, 12))
+            self._swept_for = _SweptFor(s.problem_key, plan, self.step, round(rho, 12))
         if plan is None:
             return None
         self.status = self.sweep.start(
@@ -334,7 +353,7 @@ class FrontNavigator:
         name = f"point-{point_id}"
         with st.state.lock:
             st.state.points[name] = StageResult.from_payload(payload, point_id=point_id)
-            st.state.trajectories[name] = trajectory
+            st.state.set_trajectory(name, trajectory)
         self._record_hv()
         st.notify("points", "scene", "plots", "front")
 
@@ -512,7 +531,7 @@ class FrontNavigator:
             self._remember(key, point_id, result["stage"])
             with st.state.lock:
                 st.state.points[name] = stage
-                st.state.trajectories[name] = result["trajectory"]
+                st.state.set_trajectory(name, result["trajectory"])
                 st.state.selected, st.state.selected_by_user = name, True
                 feasible = "" if stage.result.ok else f" — {stage.result.status}: {stage.result.message}"
                 st.state.message = f"Reference point → Point {point_id}{feasible}"
@@ -562,12 +581,12 @@ class FrontNavigator:
             st.store.put_blob(key, f"eval-{name}", payload)
             if st._is_current(key):
                 with st.state.lock:
-                    st.state.evaluations[name] = payload
+                    st.state.set_evaluation(name, payload)
                 st.notify("plots", "front")
 
-        def on_message(msg: tuple) -> None:
-            if msg[0] == "evaluation":
-                put(msg[1], msg[2])
+        def on_message(msg: WorkerMessage) -> None:
+            if isinstance(msg, EvaluationReady):
+                put(msg.name, msg.payload)
 
         st.jobs.run(
             JobSpec(
