@@ -424,15 +424,6 @@ def _write_bundle(bundle, out: Path | None, fmt: str) -> None:
 
 
 def cmd_serve(args) -> int:
-    from cop_app.app.access import BindError
-
-    try:
-        return _serve(args)
-    except BindError as exc:  # a host or port the user gave (a ValueError of the app layer)
-        raise CliError(str(exc)) from None
-
-
-def _serve(args) -> int:
     from cop_app.app.access import check_bind  # light: the address is checked before viser is imported
     from cop_app.io.store import check_store_path, default_store_path
 

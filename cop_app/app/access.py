@@ -48,7 +48,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from cop_app.config import PresetError
+from cop_app.config import InputError, PresetError
 
 if TYPE_CHECKING:
     import viser
@@ -169,7 +169,7 @@ def page_url(host: str, port: int, token: str | None = None) -> str:
 
 
 # ---------------------------------------------------------------------------------------- listening
-class BindError(ValueError):
+class BindError(InputError):
     """The dashboard cannot listen on the requested address (one-line message naming --host/--port)."""
 
 
