@@ -364,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--chromium", help=f"the chromium executable (default: ${CHROMIUM_ENV}, else {DEFAULT_CHROMIUM})"
     )
+    parser.add_argument("--json", help="also write every sample (seconds) to this JSON file")
     args = parser.parse_args(argv)
     chromium = chromium_path(args.chromium)
     if not Path(chromium).exists():
@@ -396,6 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     print(_row("UI round trip (ρ slider) while it computes", rest["ui_roundtrip_during_job_s"], None))
     if rest["new_point_failures"]:
         print(f"new points that failed: {rest['new_point_failures']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"preset": args.preset, "start": starts, **rest}, indent=1) + "\n")
     return 0
 
 

@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 REDRAW_INTERVAL_S = 0.02
 """The drawing thread gathers changes for this long before redrawing (at most 50 redraws/s)."""
+AFTER_WAIT_S = 0.5
+"""The figures' drawer waits at most this long for the controls' drawer to finish the same change."""
 
 
 @dataclass
@@ -81,8 +83,12 @@ class Drawer:
         server: viser.ViserServer,
         studio: Studio,
         notify_errors: bool = False,
+        after: Drawer | None = None,
     ):
         self._panels = panel_list
+        self._after = after  # a drawer whose pending redraw goes out first (the controls before the plots)
+        self._idle = threading.Event()
+        self._idle.set()
         self._notify_errors = notify_errors
         self._server = server
         self._studio = studio
@@ -99,7 +105,13 @@ class Drawer:
     def invalidate(self, parts: set[str]) -> None:
         with self._cond:
             self._dirty |= parts
+            if any(panel.parts & parts for panel in self._panels):
+                self._idle.clear()
             self._cond.notify()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait until this drawer has drawn everything reported to it (False on timeout)."""
+        return self._idle.wait(timeout_s)
 
     def draw_all(self) -> None:
         for panel in self._panels:
@@ -125,12 +137,19 @@ class Drawer:
                 if self._stop:
                     return
             time.sleep(REDRAW_INTERVAL_S)  # gather the burst
+            if self._after is not None:
+                # the controls and the scene of the same change reach the browser first: the
+                # figures' messages (tens of kB of JSON each) would otherwise delay them
+                self._after.wait_idle(AFTER_WAIT_S)
             with self._cond:
                 dirty, self._dirty = self._dirty, set()
             for panel in self._panels:
                 if panel.parts & dirty:
                     self._draw(panel)
             self.redraws += 1
+            with self._cond:
+                if not self._dirty:
+                    self._idle.set()
             if self._notify_errors and ("error" in dirty or "status" in dirty):
                 self._notify_error()
 
@@ -192,7 +211,7 @@ def build_app(
     fast.draw_all()  # before the plots panel: a new browser gets the controls ahead of plotly.js (4.8 MB)
     plots_panel = panels.populate_plots_panel(server, studio.state, studio)
     front_plots = front_panel.populate_front_plots(server, studio, plots_panel.handles["panel"])  # front
-    slow = Drawer("plots", [plots_panel, front_plots], server, studio)
+    slow = Drawer("plots", [plots_panel, front_plots], server, studio, after=fast)
     studio.subscribe(slow.invalidate)
     slow.invalidate(set(plots_panel.parts) | set(front_plots.parts))
     for drawer in (fast, slow):
