@@ -50,7 +50,9 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 READY_JS = "() => !document.body.innerText.includes('Connecting...')"
-NEW_POINT_WEIGHTS = ((0.1, 0.8, 0.1), (0.7, 0.1, 0.2), (0.15, 0.15, 0.7), (0.4, 0.4, 0.2), (0.25, 0.5, 0.25))
+NEW_POINT_WEIGHTS = ((0.1, 0.8, 0.1), (0.7, 0.1, 0.2), (0.15, 0.15, 0.7), (0.4, 0.4, 0.2), (0.3, 0.45, 0.25))
+"""Off the background sweep's 0.25 grid: a point the sweep already stored is answered from the store
+(it gets no new row, which the script would count as a failure)."""
 
 
 def _free_port() -> int:
