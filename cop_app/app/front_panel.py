@@ -77,29 +77,42 @@ def front_summary(navigator, state) -> str:
 
 def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
     """Sweep density and progress, hypervolume, reference-point navigation, front CSV."""
-    nav = studio.front
-    with server.gui.add_folder("Front"):
-        summary = server.gui.add_markdown("")
-        density = server.gui.add_dropdown(
-            "Sweep density",
-            tuple(DENSITIES),
-            initial_value=_density_label(nav.step if nav.auto else None),
-            hint="weight grid swept in the background after a plan (a user request pre-empts it)",
-        )
-        resume = server.gui.add_button(
-            "Sweep now", hint="(re)start the sweep, e.g. after Cancel: computed points are kept"
-        )
-        mode = server.gui.add_dropdown("Navigate by", tuple(MODES), initial_value=next(iter(MODES)))
-        aspiration = [
-            server.gui.add_slider(label, min=0.0, max=1.0, step=0.01, initial_value=0.5, visible=False)
-            for label in ASPIRATION_LABELS
-        ]
-        reference_button = server.gui.add_button("Compute reference point", visible=False)
-        reference_note = server.gui.add_markdown("", visible=False)
-        evaluate = server.gui.add_button("Evaluate front", hint="tracking and EKF medians of every point (slow)")
-        download = server.gui.add_button("Download front CSV")
+    h = _front_controls(server, studio.front)
+    _wire_front_controls(h, studio)
+    return Panel("front", PARTS, _FrontDraw(h, studio), h)
 
-    @density.on_update
+
+def _front_controls(server: viser.ViserServer, nav) -> dict:
+    """The controls of the *Front* folder, by name."""
+    with server.gui.add_folder("Front"):
+        return {
+            "summary": server.gui.add_markdown(""),
+            "density": server.gui.add_dropdown(
+                "Sweep density",
+                tuple(DENSITIES),
+                initial_value=_density_label(nav.step if nav.auto else None),
+                hint="weight grid swept in the background after a plan (a user request pre-empts it)",
+            ),
+            "resume": server.gui.add_button(
+                "Sweep now", hint="(re)start the sweep, e.g. after Cancel: computed points are kept"
+            ),
+            "mode": server.gui.add_dropdown("Navigate by", tuple(MODES), initial_value=next(iter(MODES))),
+            "aspiration": [
+                server.gui.add_slider(label, min=0.0, max=1.0, step=0.01, initial_value=0.5, visible=False)
+                for label in ASPIRATION_LABELS
+            ],
+            "reference": server.gui.add_button("Compute reference point", visible=False),
+            "reference_note": server.gui.add_markdown("", visible=False),
+            "evaluate": server.gui.add_button("Evaluate front", hint="tracking and EKF medians of every point (slow)"),
+            "download": server.gui.add_button("Download front CSV"),
+        }
+
+
+def _wire_front_controls(h: dict, studio) -> None:
+    """What each control of the *Front* folder does."""
+    nav = studio.front
+
+    @h["density"].on_update
     def _(event) -> None:
         if not _user(event):
             return
@@ -110,30 +123,30 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
             nav.auto = True
             nav.start_sweep(step)
 
-    @resume.on_click
+    @h["resume"].on_click
     def _(event) -> None:
         nav.auto = True
         nav.start_sweep()
 
-    @mode.on_update
+    @h["mode"].on_update
     def _(event) -> None:
         if _user(event):
             nav.set_mode(MODES[event.target.value])
 
-    on_user_values(aspiration, lambda index, value: nav.set_reference(index, value))
+    on_user_values(h["aspiration"], lambda index, value: nav.set_reference(index, value))
 
-    @reference_button.on_click
+    @h["reference"].on_click
     def _(event) -> None:
-        nav.request_reference(tuple(float(s.value) for s in aspiration))
+        nav.request_reference(tuple(float(s.value) for s in h["aspiration"]))
 
-    @evaluate.on_click
+    @h["evaluate"].on_click
     def _(event) -> None:
         n = nav.evaluate_front()
         with studio.state.lock:
             studio.state.message = f"Evaluating {n} front point(s)." if n else "Every front point is evaluated."
         studio.notify("status")
 
-    @download.on_click
+    @h["download"].on_click
     def _(event) -> None:
         with studio.state.lock:
             key = studio.state.problem_key
@@ -141,58 +154,56 @@ def populate_front_panel(server: viser.ViserServer, state, studio) -> Panel:
         if event.client is not None:
             event.client.send_file_download(f"front-{key}.csv", data, save_immediately=True)
 
-    ranges: dict[str, tuple] = {}
 
-    def draw() -> None:
-        s = studio.state
-        summary.content = front_summary(nav, s)
+REFERENCE_NOTE = (
+    "Point of the achievement function s(F; q) = max_i λ_i (F_i − q_i) + ρ Σ_j c_j (F_j − q_j) "
+    "(Wierzbicki 1980): the utopia of the Tchebycheff utility replaced by your aspiration levels q, "
+    "between utopia (left) and nadir (right). It is computed when a slider rests."
+)
+
+
+class _FrontDraw:
+    """Redraws the *Front* folder: the summary, the reference-point controls, the density."""
+
+    def __init__(self, h: dict, studio):
+        self.h, self.studio, self.nav = h, studio, studio.front
+        self.plan_key: tuple | None = None  # utopia and nadir the aspiration sliders span
+
+    def __call__(self) -> None:
+        h, nav, s = self.h, self.nav, self.studio.state
+        h["summary"].content = front_summary(nav, s)
         with s.lock:
             plan = s.plan
         ref_mode = nav.mode == "reference" and plan is not None
-        for h in (*aspiration, reference_button, reference_note):
-            if h.visible != ref_mode:
-                h.visible = ref_mode
+        for handle in (*h["aspiration"], h["reference"], h["reference_note"]):
+            if handle.visible != ref_mode:
+                handle.visible = ref_mode
         if plan is None:
             return
+        self._aspiration(plan, ref_mode)
+        if ref_mode:
+            h["reference_note"].content = REFERENCE_NOTE
+        target = _density_label(nav.step if nav.auto else None)
+        if h["density"].value != target:
+            h["density"].value = target
+
+    def _aspiration(self, plan, ref_mode: bool) -> None:
+        """Span the aspiration sliders from utopia to nadir (once per plan) and follow q."""
+        nav, sliders = self.nav, self.h["aspiration"]
         key = (tuple(plan.utopia), tuple(plan.nadir))
         q = nav.reference if nav.reference is not None else nav.default_reference()
-        if ranges.get("plan") != key:
-            ranges["plan"] = key
-            for i, slider in enumerate(aspiration):
+        if self.plan_key != key:
+            self.plan_key = key
+            for i, slider in enumerate(sliders):
                 lo, hi = sorted((float(plan.utopia[i]), float(plan.nadir[i])))
                 span = hi - lo if hi > lo else max(abs(hi), 1.0) * 1e-3
                 slider.min, slider.max = lo, hi
                 slider.step = float(f"{span / 200:.2g}")
                 slider.value = float(min(max(q[i], lo), hi))
         elif ref_mode:
-            for i, slider in enumerate(aspiration):
+            for i, slider in enumerate(sliders):
                 if abs(float(slider.value) - q[i]) > 1e-9 * max(1.0, abs(q[i])):
                     slider.value = float(q[i])
-        if ref_mode:
-            reference_note.content = (
-                "Point of the achievement function s(F; q) = max_i λ_i (F_i − q_i) + ρ Σ_j c_j (F_j − q_j) "
-                "(Wierzbicki 1980): the utopia of the Tchebycheff utility replaced by your aspiration levels q, "
-                "between utopia (left) and nadir (right). It is computed when a slider rests."
-            )
-        target = _density_label(nav.step if nav.auto else None)
-        if density.value != target:
-            density.value = target
-
-    return Panel(
-        "front",
-        PARTS,
-        draw,
-        {
-            "summary": summary,
-            "density": density,
-            "resume": resume,
-            "mode": mode,
-            "aspiration": aspiration,
-            "reference": reference_button,
-            "evaluate": evaluate,
-            "download": download,
-        },
-    )
 
 
 def populate_front_plots(server: viser.ViserServer, studio, window) -> Panel:
