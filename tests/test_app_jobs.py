@@ -405,3 +405,25 @@ def test_an_export_delivers_the_file_and_shows_the_vehicles_feasibility_report(s
     assert "SIS" in report and ("feasible" in report)
     for limit in ("speed_max_m_s", "tilt_max_deg", "z_min_m"):
         assert limit in report, report
+
+
+def test_layers_legend_states_the_colour_scale_flights_and_tube():
+    """The *Layers* legend: the λ_min scale spans the 5th percentile .. max of log10 λ_min (closed
+    form), the flight count and level and the tube's σ and capped samples are the scene's."""
+    from types import SimpleNamespace
+
+    from cop_app.app.panels.layers import legend_html
+
+    lam = np.logspace(-4.0, 2.0, 121)  # log10 in steps of 0.05 from -4 to 2: 5th percentile -3.7
+    traj = SimpleNamespace(lambda_min=lam, mc_r=np.zeros((7, 3, 10)), mc_level=0.05)
+    scene = SimpleNamespace(show_flights=True, show_tube=True, tube_level=0.02, tube_capped=3)
+    text = legend_html(["sis", "cop"], traj, scene)
+    assert "10<sup>-3.7</sup> … 10<sup>2.0</sup>" in text
+    assert "grey: 7 closed-loop flights" in text and "±5 %" in text
+    assert "rings: ‖Π_r‖ × 2 %" in text and "3 sample(s) wider than" in text
+    assert text.count("background:") >= 3  # two swatches and the colour bar
+    quiet = SimpleNamespace(show_flights=False, show_tube=False, tube_level=0.02, tube_capped=0)
+    bare = legend_html(
+        ["sis"], SimpleNamespace(lambda_min=np.zeros(4), mc_r=np.zeros((7, 3, 10)), mc_level=0.05), quiet
+    )
+    assert "λ_min" not in bare and "grey:" not in bare and "rings:" not in bare

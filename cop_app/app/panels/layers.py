@@ -58,39 +58,7 @@ def populate_layers_panel(server: viser.ViserServer, state: AppState, studio: St
             names = [n for n in s.names() if n in s.trajectories]
             sel = s.selected
             traj = s.trajectories.get(sel) if sel else None
-            mc_level = None if traj is None else float(traj.mc_level)
-        items = "".join(
-            f'<span style="display:inline-block;margin-right:10px;white-space:nowrap">'
-            f'<span style="display:inline-block;width:18px;height:4px;vertical-align:middle;background:{plots.kind_color(n)}">'
-            f"</span> {html.escape(plots.kind_label(n))}</span>"
-            for n in names
-        )
-        lam_text = ""
-        if traj is not None:
-            _, lo, hi = lambda_scale(traj.lambda_min)
-            if np.isfinite(lo):
-                lam_text = (
-                    '<div style="margin-top:6px">λ_min per window [–]: '
-                    f'<span style="display:inline-block;width:90px;height:8px;vertical-align:middle;'
-                    'background:linear-gradient(90deg,#440154,#31688e,#35b779,#fde725)"></span> '
-                    f"10<sup>{lo:.1f}</sup> … 10<sup>{hi:.1f}</sup> (dark: poorly, yellow: well observable)</div>"
-                )
-            if scene.show_flights:
-                lam_text += (
-                    f'<div style="color:#777">grey: {len(traj.mc_r)} closed-loop flights with k_f, k_m '
-                    f"perturbed by up to ±{mc_level * 100:g} %</div>"
-                )
-            if scene.show_tube:
-                capped = (
-                    f"; {scene.tube_capped} sample(s) wider than {TUBE_MAX_RADIUS_M:g} m, drawn red at that radius"
-                    if scene.tube_capped
-                    else ""
-                )
-                lam_text += (
-                    f'<div style="color:#777">rings: ‖Π_r‖ × {scene.tube_level * 100:g} %, the first-order '
-                    f"position deviation [m]{capped}</div>"
-                )
-        legend.content = f'<div style="font-size:0.85em;line-height:1.6">{items}{lam_text}</div>'
+        legend.content = legend_html(names, traj, scene)
 
     return Panel(
         "layers",
@@ -98,3 +66,48 @@ def populate_layers_panel(server: viser.ViserServer, state: AppState, studio: St
         draw,
         {"tube": tube, "level": level, "lambda": lam, "flights": flights, "legend": legend},
     )
+
+
+def legend_html(names: list[str], traj, scene: SceneView) -> str:
+    """The legend: a colour swatch per shown trajectory, then (for the selection ``traj``) the
+    λ_min colour scale, the perturbed flights and the tube, each when drawn."""
+    items = "".join(
+        f'<span style="display:inline-block;margin-right:10px;white-space:nowrap">'
+        f'<span style="display:inline-block;width:18px;height:4px;vertical-align:middle;background:{plots.kind_color(n)}">'
+        f"</span> {html.escape(plots.kind_label(n))}</span>"
+        for n in names
+    )
+    notes = "" if traj is None else _lambda_note(traj) + _overlay_notes(traj, scene)
+    return f'<div style="font-size:0.85em;line-height:1.6">{items}{notes}</div>'
+
+
+def _lambda_note(traj) -> str:
+    _, lo, hi = lambda_scale(traj.lambda_min)
+    if not np.isfinite(lo):
+        return ""
+    return (
+        '<div style="margin-top:6px">λ_min per window [–]: '
+        f'<span style="display:inline-block;width:90px;height:8px;vertical-align:middle;'
+        'background:linear-gradient(90deg,#440154,#31688e,#35b779,#fde725)"></span> '
+        f"10<sup>{lo:.1f}</sup> … 10<sup>{hi:.1f}</sup> (dark: poorly, yellow: well observable)</div>"
+    )
+
+
+def _overlay_notes(traj, scene: SceneView) -> str:
+    text = ""
+    if scene.show_flights:
+        text += (
+            f'<div style="color:#777">grey: {len(traj.mc_r)} closed-loop flights with k_f, k_m '
+            f"perturbed by up to ±{float(traj.mc_level) * 100:g} %</div>"
+        )
+    if scene.show_tube:
+        capped = (
+            f"; {scene.tube_capped} sample(s) wider than {TUBE_MAX_RADIUS_M:g} m, drawn red at that radius"
+            if scene.tube_capped
+            else ""
+        )
+        text += (
+            f'<div style="color:#777">rings: ‖Π_r‖ × {scene.tube_level * 100:g} %, the first-order '
+            f"position deviation [m]{capped}</div>"
+        )
+    return text
