@@ -482,14 +482,7 @@ class ResultStore:
 
     def put_stage(self, key: str, stage: str, payload: Mapping[str, Any]) -> None:
         """Store the result of one pipeline stage, replacing an earlier one, in one transaction."""
-        doc, arrays = self._encode(payload, f"stage {stage!r} of problem {key!r}")
-        with self.transaction():
-            self._execute(
-                "INSERT INTO stages (key, stage, updated, doc, arrays) VALUES (?, ?, ?, ?, ?) "
-                "ON CONFLICT (key, stage) DO UPDATE SET updated = excluded.updated, doc = excluded.doc, "
-                "arrays = excluded.arrays",
-                (key, stage, time.time(), doc, arrays),
-            )
+        self._upsert("stages", "stage", key, stage, payload, f"stage {stage!r} of problem {key!r}")
         self.checkpoint()
 
     def get_stage(self, key: str, stage: str) -> dict[str, Any] | None:
@@ -557,11 +550,15 @@ class ResultStore:
 
     def put_blob(self, key: str, name: str, payload: Mapping[str, Any]) -> None:
         """Store a named result (evaluation, trajectory, campaign entry), replacing an earlier one."""
-        doc, arrays = self._encode(payload, f"blob {name!r} of problem {key!r}")
+        self._upsert("blobs", "name", key, name, payload, f"blob {name!r} of problem {key!r}")
+
+    def _upsert(self, table: str, column: str, key: str, name: str, payload: Mapping[str, Any], what: str) -> None:
+        """Insert or replace the row (key, name) of ``stages`` or ``blobs`` in one transaction."""
+        doc, arrays = self._encode(payload, what)
         with self.transaction():
             self._execute(
-                "INSERT INTO blobs (key, name, updated, doc, arrays) VALUES (?, ?, ?, ?, ?) "
-                "ON CONFLICT (key, name) DO UPDATE SET updated = excluded.updated, doc = excluded.doc, "
+                f"INSERT INTO {table} (key, {column}, updated, doc, arrays) VALUES (?, ?, ?, ?, ?) "
+                f"ON CONFLICT (key, {column}) DO UPDATE SET updated = excluded.updated, doc = excluded.doc, "
                 "arrays = excluded.arrays",
                 (key, name, time.time(), doc, arrays),
             )
