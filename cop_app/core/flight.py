@@ -332,7 +332,9 @@ def _per_step(adj, nadj: int):
     return ca.vertcat(*[adj[:, i * c : (i + 1) * c] for i in range(nadj)])
 
 
-def _reverse_steps(s: FlightStructure, n_sens: int, n_plain: int) -> tuple[ca.Function, ca.Function]:
+def _reverse_steps(
+    s: FlightStructure, sens: ca.Function, plain: ca.Function, n_sens: int, n_plain: int
+) -> tuple[ca.Function, ca.Function]:
     """One backward step of the sensitivity and of the plain flight, for folding in reverse time.
 
     ``sens_back(lz, lS, z, S, refs, sZ, sS, sU, sTH) -> (lz', lS', a_refs)``: given the adjoints
@@ -340,8 +342,8 @@ def _reverse_steps(s: FlightStructure, n_sens: int, n_plain: int) -> tuple[ca.Fu
     seeds ``s``), u_k and Theta_k, the adjoints of its inputs z_k, S_k and stage references.
     ``plain_back(lz, z, refs, sZ, sU) -> (lz', a_refs)`` likewise without sensitivities. The
     forward step is recomputed inside from z_k (SX), so the reverse fold needs no stored tape.
+    ``sens`` and ``plain`` are the forward steps of :func:`_step_functions`.
     """
-    sens, plain = _step_functions(s)
     p_nom = ca.DM(s.preset.vehicle.p_nominal)
     z, S, ref3 = ca.SX.sym("z", NZ), ca.SX.sym("S", NZ * NP), ca.SX.sym("refs", NSTAGE_REF)
 
@@ -381,6 +383,7 @@ class _FlightGraph:
         self.dec = ca.MX.sym("dec", s.n_dec)
         self.start, self.target = ca.MX.sym("start", 4), ca.MX.sym("target", 4)
         self.ins = [self.dec, self.start, self.target]
+        self.back = list(range(self.N - 1, -1, -1))  # a reverse sweep visits steps N-1 .. 0
         self._reference()
         self._final_sample()
         self._windows()
@@ -394,6 +397,7 @@ class _FlightGraph:
         cps = C_int @ a + C_start @ self.start + C_final @ final  # (n*(d+1)*4,) piece-major
         cp_pieces = ca.reshape(cps, (d + 1) * 4, n)
         self.refs_all = _reference_function(s).map(n)(cp_pieces)  # (30, N): stage references of every step
+        self.refs_of = ca.Function("refs_of", self.ins, [self.refs_all])  # its reverse: adjoints to dec
         self.ref_T = _final_reference(s, cp_pieces[:, n - 1])  # the reference at t = T
         self.ref_samples = _reference_at_samples(s, cp_pieces)  # envelope: reference and derivatives at t_k
         st = self.start
@@ -493,11 +497,9 @@ class _FlightGraph:
         nadj = sum(n for _, n in groups)
         adj = [heads[name].reverse(n)(*nominal, *ins, ca.DM.zeros(n, 1), ca.DM.eye(n)) for name, n in groups]
         seeds = [_per_step(ca.horzcat(*[a[i] for a in adj]), nadj) for i in range(4)]  # Z, S, U, TH
-        back = list(range(N - 1, -1, -1))
-        a_ref = fold(*accumulators(nadj), *step_inputs(*seeds))[-1][:, back]  # (30 nadj, N), step order
+        a_ref = fold(*accumulators(nadj), *step_inputs(*seeds))[-1][:, self.back]  # (30 nadj, N), step order
         a_ref = ca.horzcat(*[a_ref[i * NSTAGE_REF : (i + 1) * NSTAGE_REF, :] for i in range(nadj)])
-        refs_of = ca.Function("refs_of", ins, [self.refs_all])
-        via_refs = refs_of.reverse(nadj)(*ins, ca.DM.zeros(NSTAGE_REF, N), a_ref)[0]
+        via_refs = self.refs_of.reverse(nadj)(*ins, ca.DM.zeros(NSTAGE_REF, N), a_ref)[0]
         return (ca.horzcat(*[a[4] for a in adj]) + via_refs).T
 
     def gradient_rows(self, Z_all, S_all, U_all, TH_all):
@@ -512,9 +514,9 @@ class _FlightGraph:
         """
         N, refs = self.N, self.refs_all
         heads = self.heads()
-        rev_sens, rev_plain = _reverse_steps(self.s, 2, N_PLAIN_ROWS)
-        back = list(range(N - 1, -1, -1))  # the reverse sweep visits steps N-1 .. 0
-        after = [k + 1 for k in back]  # ... and seeds each with the adjoint of its output z_{k+1}
+        rev_sens, rev_plain = _reverse_steps(self.s, self.sens_step, self.plain_step, 2, N_PLAIN_ROWS)
+        back = self.back
+        after = [k + 1 for k in back]  # step k is seeded with the adjoint of its output z_{k+1}
         J_sens = self.dec_rows(
             heads,
             [("sens", 2)],
