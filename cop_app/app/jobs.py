@@ -1,14 +1,14 @@
-"""Background jobs of the dashboard: a spawn-context process pool with one coalescing slot per kind.
+"""Background jobs of the dashboard: a process pool with one coalescing slot per kind.
 
 A *kind* (``"plan"``, ``"point"``, ``"evaluation"``, ...) runs at most one job at a time, and keeps
 at most one request waiting (a queue of depth 1): a newer request replaces the waiting one, the
 running job is never restarted. A request may be *debounced*: it waits until no newer request of
 its kind came for ``debounce_s`` (a slider drag fires dozens of updates; only the last one runs).
-A request is a ``build()`` callable returning the :class:`JobSpec` *when the job starts*, so it
-sees the state of that moment (e.g. what is still left to evaluate).
+A request is a ``build()`` callable returning the :class:`~cop_app.app.job.JobSpec` *when the job
+starts*, so it sees the state of that moment (e.g. what is still left to evaluate).
 
-* **Workers** are a ``ProcessPoolExecutor`` of the ``spawn`` context (forked workers would inherit
-  the server's listening socket). Worker functions are top-level (:mod:`cop_app.app.workers`).
+* **Workers** are a ``ProcessPoolExecutor`` of the ``spawn`` context (:mod:`cop_app.app.pool`;
+  worker functions are top-level, :mod:`cop_app.app.workers`).
 * **Cancel** is cooperative: each job gets a ``multiprocessing.Manager`` Event; the worker sees it
   as a ``cancel()`` callable that the optimiser polls at every objective evaluation.
 * **Progress** and partial results travel through a Manager queue; a relay thread hands them to
@@ -17,14 +17,8 @@ sees the state of that moment (e.g. what is still left to evaluate).
   (:func:`cop_app.lifetime.die_with_parent`).
 * **Crash recovery**: a worker that dies (e.g. SIGKILL) breaks the pool; every job in it reports
   an error through ``on_error``, the pool is replaced and waiting requests run on the new one.
-
-* **Background sweep** (:meth:`JobManager.start_sweep`): a queue of :class:`SweepItem` (e.g. the
-  weight grid of the Pareto front) run up to ``parallel`` at a time whenever no *foreground* job
-  (``preempted_by``: by default ``plan`` and ``point``) runs or waits. A foreground request
-  pre-empts it: the running sweep items are cancelled and go back to the head of the queue, and
-  the sweep resumes once the foreground is idle. Cancel stops it. A worker that dies takes only
-  the items that were in the broken pool: each goes back to the queue (at most ``max_attempts``
-  starts per item, then it is reported lost), and the sweep continues on the new pool.
+* **Background sweep** (:meth:`JobManager.start_sweep`, :mod:`cop_app.app.background_sweep`): a
+  queue of items run whenever no foreground job runs or waits, pre-empted by one.
 
 One dispatcher thread starts jobs and runs their completion callbacks, in order.
 """
@@ -32,7 +26,6 @@ One dispatcher thread starts jobs and runs their completion callbacks, in order.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import itertools
 import logging
 import multiprocessing
@@ -42,153 +35,20 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
 from multiprocessing.managers import SyncManager
-from typing import Any, NamedTuple
 
+from cop_app.app.background_sweep import Sweep, SweepItem, SweepScheduling, SweepStatus
+from cop_app.app.job import Job, JobEvent, JobSpec, Request
+from cop_app.app.pool import WORKER_NICE, Relayed, new_executor, run_in_worker
 from cop_app.lifetime import die_with_parent
 from cop_app.vocabulary import JobState
 
+__all__ = ["WORKER_NICE", "JobEvent", "JobManager", "JobSpec", "SweepItem", "SweepStatus"]
+
 log = logging.getLogger(__name__)
 
-WORKER_NICE = 5
-"""Workers run at a lower CPU priority than the server, which keeps the UI responsive."""
 
-
-@dataclass
-class JobSpec:
-    """One job: a top-level worker function, its arguments, and where its results go.
-
-    ``fn(*args, cancel=..., emit=..., **kwargs)`` runs in a worker; ``on_message(msg)`` receives
-    every message it emits (for the dashboard's workers a :data:`~cop_app.app.messages.WorkerMessage`), ``on_done(result)`` its return value, ``on_error(text)`` a failure
-    (exception in the worker, or a worker process that died). Callbacks run in the server.
-    """
-
-    fn: Callable[..., Any]
-    args: tuple = ()
-    kwargs: dict = field(default_factory=dict)
-    label: str = ""
-    on_message: Callable[[Any], None] | None = None
-    on_done: Callable[[Any], None] | None = None
-    on_error: Callable[[str], None] | None = None
-
-
-@dataclass
-class JobEvent:
-    """A change of a job kind's state, for status displays (:class:`~cop_app.vocabulary.JobState`):
-    queued, started, done, failed, cancelled (also a waiting request dropped by Cancel), superseded
-    (replaced by a newer request), pool-replaced (after a crash)."""
-
-    kind: str
-    what: JobState
-    job_id: int | None = None
-    label: str = ""
-    message: str = ""
-
-    def __post_init__(self) -> None:
-        self.what = JobState(self.what)
-
-
-@dataclass
-class _Job:
-    job_id: int
-    kind: str
-    spec: JobSpec
-    cancel_event: Any
-    future: Future | None = None
-    executor: ProcessPoolExecutor | None = None
-    finished: bool = False
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    started_at: float = field(default_factory=time.monotonic)
-    sweep: Any = None
-    """The :class:`_Sweep` a sweep item's job belongs to."""
-    item: SweepItem | None = None
-    preempted: bool = False
-
-
-@dataclass
-class SweepItem:
-    """One unit of a background sweep: ``key`` names it (e.g. a grid index), ``build()`` returns its
-    :class:`JobSpec` when it starts (``None``: nothing left to do, e.g. computed meanwhile)."""
-
-    key: Any
-    build: Callable[[], JobSpec | None]
-    attempts: int = 0
-
-
-@dataclass
-class SweepStatus:
-    """Progress of a background sweep (a snapshot; ``keys`` in the order they were delivered)."""
-
-    label: str
-    total: int
-    waiting: int
-    running: int
-    delivered: list = field(default_factory=list)
-    """Keys whose job finished and whose callbacks ran (or that had nothing to do), in order."""
-    lost: list = field(default_factory=list)
-    """Keys given up after ``max_attempts`` crashed starts, or whose build failed."""
-    preemptions: int = 0
-    state: str = "running"
-    """running, done, cancelled, replaced."""
-
-    @property
-    def finished(self) -> bool:
-        return self.state != "running"
-
-
-@dataclass
-class _Sweep:
-    items: collections.deque
-    parallel: int
-    preempted_by: tuple[str, ...]
-    max_attempts: int
-    status: SweepStatus
-    on_finished: Callable[[SweepStatus], None] | None
-    running: dict = field(default_factory=dict)
-    """job id -> (SweepItem, _Job)."""
-    starting: int = 0
-    finished_called: bool = False
-
-
-@dataclass
-class _Request:
-    build: Callable[[], JobSpec | None]
-    due: float
-    label: str
-
-
-def _init_worker(parent_pid: int | None = None) -> None:
-    """Worker start: dies with the server, one BLAS thread (2 shared cores), lower priority."""
-    die_with_parent(parent_pid)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    try:
-        os.nice(WORKER_NICE)
-    except OSError:  # pragma: no cover - not permitted on some systems
-        pass
-
-
-class Relayed(NamedTuple):
-    """What a worker puts on the Manager queue: the job's id and one message it emitted."""
-
-    job_id: int
-    message: Any
-
-
-def _run_in_worker(fn, job_id: int, queue, cancel_event, args: tuple, kwargs: dict):
-    """Entry point in the worker: wire ``cancel`` and ``emit`` to the Manager event and queue."""
-
-    def emit(message) -> None:
-        queue.put(Relayed(job_id, message))
-
-    def cancel() -> bool:
-        return cancel_event.is_set()
-
-    return fn(*args, cancel=cancel, emit=emit, **kwargs)
-
-
-class JobManager:
+class JobManager(SweepScheduling):
     """Process pool, one coalescing request slot per job kind, cancel, progress relay, crash recovery.
 
     Args:
@@ -213,16 +73,16 @@ class JobManager:
         self._executor = self._new_executor()
         self._cond = threading.Condition()
         self._ids = itertools.count(1)
-        self._running: dict[str, _Job] = {}
-        self._direct: dict[int, _Job] = {}
-        self._pending: dict[str, _Request] = {}
+        self._running: dict[str, Job] = {}
+        self._direct: dict[int, Job] = {}
+        self._pending: dict[str, Request] = {}
         self._starting: set[str] = set()
         """Kinds taken from the waiting slot and being built/submitted (busy, not yet running)."""
-        self._completions: collections.deque[_Job] = collections.deque()
-        self._jobs: dict[int, _Job] = {}
+        self._completions: collections.deque[Job] = collections.deque()
+        self._jobs: dict[int, Job] = {}
         self._event_buffer: list[JobEvent] = []
-        self._finished_sweeps: list[_Sweep] = []
-        self._sweep: _Sweep | None = None
+        self._finished_sweeps: list[Sweep] = []
+        self._sweep: Sweep | None = None
         self.last_sweep: SweepStatus | None = None
         """Status of the latest background sweep (running or finished)."""
         self._closed = False
@@ -245,7 +105,7 @@ class JobManager:
             if self._closed:
                 raise RuntimeError("the job manager is shut down")
             old = self._pending.get(kind)
-            self._pending[kind] = _Request(build, time.monotonic() + max(0.0, debounce_s), label)
+            self._pending[kind] = Request(build, time.monotonic() + max(0.0, debounce_s), label)
             self._preempt_sweep_locked(kind)
             self._cond.notify_all()
         self._flush_events()
@@ -311,65 +171,6 @@ class JobManager:
             time.sleep(0.02)
         return not self.is_busy(kind)
 
-    def start_sweep(
-        self,
-        items,
-        *,
-        parallel: int | None = None,
-        preempted_by: tuple[str, ...] = ("plan", "point"),
-        max_attempts: int = 2,
-        label: str = "sweep",
-        on_finished: Callable[[SweepStatus], None] | None = None,
-    ) -> SweepStatus:
-        """Start a background sweep over ``items`` (:class:`SweepItem`, run in the given order).
-
-        Replaces a running sweep (its running items are cancelled). ``parallel`` items run at once
-        (default: every worker). ``on_finished(status)`` runs in the dispatcher once every item is
-        delivered or lost, or the sweep was cancelled. Returns the live :class:`SweepStatus`.
-        """
-        items = list(items)
-        status = SweepStatus(label=label, total=len(items), waiting=len(items), running=0)
-        with self._cond:
-            if self._closed:
-                raise RuntimeError("the job manager is shut down")
-            if self._sweep is not None:
-                self._stop_sweep_locked("replaced")
-            self._sweep = _Sweep(
-                collections.deque(items),
-                max(1, int(parallel or self.workers)),
-                tuple(preempted_by),
-                max(1, int(max_attempts)),
-                status,
-                on_finished,
-            )
-            self.last_sweep = status
-            self._emit_later(JobEvent("sweep", JobState.QUEUED, label=label, message=f"{len(items)} items"))
-            self._check_sweep_finished_locked(self._sweep)  # nothing to do: done at once
-            self._cond.notify_all()
-        self._flush_events()
-        self._run_sweep_finished()
-        return status
-
-    def reorder_sweep(self, keys) -> None:
-        """Put the waiting sweep items in the order of ``keys`` (keys not listed keep their order, after)."""
-        with self._cond:
-            sweep = self._sweep
-            if sweep is None:
-                return
-            rank = {k: i for i, k in enumerate(keys)}
-            ordered = sorted(enumerate(sweep.items), key=lambda t: (rank.get(t[1].key, len(rank)), t[0]))
-            sweep.items = collections.deque(item for _, item in ordered)
-
-    def sweep_status(self) -> SweepStatus | None:
-        """A snapshot of the latest sweep's status (``None``: no sweep yet)."""
-        with self._cond:
-            st = self.last_sweep
-            if st is None:
-                return None
-            if self._sweep is not None and self._sweep.status is st:
-                st.waiting, st.running = len(self._sweep.items), len(self._sweep.running) + self._sweep.starting
-            return dataclasses.replace(st, delivered=list(st.delivered), lost=list(st.lost))
-
     def worker_pids(self) -> list[int]:
         """Process ids of the pool's live workers."""
         processes = getattr(self._executor, "_processes", None) or {}
@@ -404,155 +205,13 @@ class JobManager:
             pass
         self._relay.join(timeout)
 
-    # ------------------------------------------------------------------ internals: sweep
     def _foreground_busy_locked(self, kinds: tuple[str, ...]) -> bool:
+        """Whether a job of one of ``kinds`` runs, waits or is being started (what pre-empts a sweep)."""
         return any(k in self._running or k in self._pending or k in self._starting for k in kinds)
-
-    def _preempt_sweep_locked(self, kind: str) -> None:
-        """A foreground request of ``kind``: cancel the sweep's running items (they are requeued)."""
-        sweep = self._sweep
-        if sweep is None or kind not in sweep.preempted_by or not sweep.running:
-            return
-        for _item, job in sweep.running.values():
-            if not job.preempted:
-                job.preempted = True
-                sweep.status.preemptions += 1
-                try:
-                    job.cancel_event.set()
-                except (OSError, EOFError, BrokenPipeError) as exc:  # pragma: no cover - manager gone
-                    log.warning("could not pre-empt sweep job %s: %s", job.job_id, exc)
-        self._emit_later(JobEvent("sweep", JobState.PREEMPTED, label=sweep.status.label, message=f"by {kind}"))
-
-    def _stop_sweep_locked(self, state: str) -> None:
-        sweep = self._sweep
-        self._sweep = None
-        sweep.items.clear()
-        sweep.status.state = state
-        sweep.status.waiting = 0
-        for _item, job in sweep.running.values():
-            try:
-                job.cancel_event.set()
-            except (OSError, EOFError, BrokenPipeError):  # pragma: no cover
-                pass
-        self._emit_later(JobEvent("sweep", JobState.CANCELLED, label=sweep.status.label, message=state))
-        self._check_sweep_finished_locked(sweep)
-
-    def _sweep_can_start_locked(self) -> bool:
-        sweep = self._sweep
-        return bool(
-            sweep is not None
-            and sweep.items
-            and len(sweep.running) + sweep.starting < sweep.parallel
-            and not self._foreground_busy_locked(sweep.preempted_by)
-        )
-
-    def _start_sweep_items(self) -> None:
-        """Start waiting sweep items while there is room and no foreground job (dispatcher thread)."""
-        while True:
-            with self._cond:
-                if self._closed or not self._sweep_can_start_locked():
-                    break
-                sweep = self._sweep
-                item = sweep.items.popleft()
-                sweep.starting += 1
-            spec = None
-            try:
-                spec = item.build()
-            except Exception as exc:  # noqa: BLE001 - a bad item is reported, the sweep goes on
-                log.exception("building sweep item %r failed", item.key)
-                with self._cond:
-                    sweep.status.lost.append(item.key)
-                self._emit(
-                    JobEvent("sweep", JobState.FAILED, label=f"{item.key}", message=f"{type(exc).__name__}: {exc}")
-                )
-            with self._cond:
-                sweep.starting -= 1
-                if spec is None:
-                    if item.key not in sweep.status.lost:
-                        sweep.status.delivered.append(item.key)
-                elif self._sweep is sweep and self._foreground_busy_locked(sweep.preempted_by):
-                    sweep.items.appendleft(item)  # a user request came while it was built: it goes first
-                elif self._sweep is sweep and not self._closed:
-                    job = self._start_locked("sweep", spec)
-                    if job is not None:
-                        job.sweep, job.item = sweep, item
-                        item.attempts += 1
-                        sweep.running[job.job_id] = (item, job)
-                    else:
-                        sweep.items.appendleft(item)
-                self._check_sweep_finished_locked(sweep)
-            self._flush_events()
-            self._run_sweep_finished()
-
-    def _check_sweep_finished_locked(self, sweep: _Sweep) -> None:
-        if sweep.items or sweep.running or sweep.starting:
-            return
-        if self._sweep is sweep:
-            self._sweep = None
-            sweep.status.state = "done"
-            sweep.status.waiting = sweep.status.running = 0
-            self._emit_later(
-                JobEvent(
-                    "sweep",
-                    JobState.DONE,
-                    label=sweep.status.label,
-                    message=f"{len(sweep.status.delivered)} of {sweep.status.total} delivered",
-                )
-            )
-        if sweep.on_finished is not None and not sweep.finished_called:
-            sweep.finished_called = True
-            self._finished_sweeps.append(sweep)
-
-    def _run_sweep_finished(self) -> None:
-        with self._cond:
-            done, self._finished_sweeps = self._finished_sweeps, []
-        for sweep in done:
-            try:
-                sweep.on_finished(sweep.status)
-            except Exception:  # noqa: BLE001
-                log.exception("sweep completion callback failed")
-
-    def _finish_sweep_job(self, job: _Job, future: Future, exc: BaseException | None) -> None:
-        """Completion of a sweep item's job: deliver, requeue (pre-empted, crashed) or give up."""
-        sweep, item = job.sweep, job.item
-        requeue = False
-        result = None
-        if exc is None:
-            result = future.result()
-            status = result.get("status") if isinstance(result, dict) else None
-            requeue = job.preempted and status == "cancelled"
-        elif isinstance(exc, BrokenProcessPool):
-            requeue = item.attempts < sweep.max_attempts
-        with self._cond:
-            sweep.running.pop(job.job_id, None)
-            alive = self._sweep is sweep
-            if requeue and alive:
-                sweep.items.appendleft(item)
-        if requeue and alive:
-            self._emit(
-                JobEvent(
-                    "sweep",
-                    JobState.REQUEUED,
-                    job.job_id,
-                    job.spec.label,
-                    "pre-empted" if exc is None else "worker died",
-                )
-            )
-        elif not requeue:
-            self._run_callbacks(job, future, exc)
-            with self._cond:
-                (sweep.status.delivered if exc is None else sweep.status.lost).append(item.key)
-        with self._cond:
-            self._check_sweep_finished_locked(sweep)
-            self._cond.notify_all()
-        self._flush_events()
-        self._run_sweep_finished()
 
     # ------------------------------------------------------------------ internals
     def _new_executor(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=self._ctx, initializer=_init_worker, initargs=(os.getpid(),)
-        )
+        return new_executor(self.workers, self._ctx)
 
     def _emit_later(self, event: JobEvent) -> None:
         """Queue an event while holding the condition; :meth:`_flush_events` sends it after."""
@@ -572,15 +231,15 @@ class JobManager:
         except Exception:  # noqa: BLE001 - a display callback must not kill the manager
             log.exception("job event callback failed")
 
-    def _start_locked(self, kind: str, spec: JobSpec) -> _Job | None:
+    def _start_locked(self, kind: str, spec: JobSpec) -> Job | None:
         """Submit a job to the pool (caller holds the condition). Replaces a broken pool once."""
         job_id = next(self._ids)
-        job = _Job(job_id, kind, spec, self._manager.Event())
+        job = Job(job_id, kind, spec, self._manager.Event())
         for attempt in range(2):
             try:
                 job.executor = self._executor
                 job.future = self._executor.submit(
-                    _run_in_worker, spec.fn, job_id, self._queue, job.cancel_event, spec.args, spec.kwargs
+                    run_in_worker, spec.fn, job_id, self._queue, job.cancel_event, spec.args, spec.kwargs
                 )
                 break
             except (BrokenProcessPool, RuntimeError) as exc:
@@ -603,7 +262,7 @@ class JobManager:
         self.pool_replacements += 1
         self._emit_later(JobEvent("pool", JobState.POOL_REPLACED, message=why))
 
-    def _completed(self, job: _Job) -> None:
+    def _completed(self, job: Job) -> None:
         with self._cond:
             self._completions.append(job)
             self._cond.notify_all()
@@ -659,7 +318,7 @@ class JobManager:
                 self._flush_events()
             self._start_sweep_items()
 
-    def _finish(self, job: _Job) -> None:
+    def _finish(self, job: Job) -> None:
         """Completion of one job: the pool's replacement after a crash, its callbacks, then its slot.
 
         The job keeps its kind's slot until its callbacks have run, so :meth:`is_busy` stays true
@@ -689,7 +348,7 @@ class JobManager:
                 self._jobs.pop(job.job_id, None)
                 self._cond.notify_all()
 
-    def _run_callbacks(self, job: _Job, future: Future, exc: BaseException | None) -> None:
+    def _run_callbacks(self, job: Job, future: Future, exc: BaseException | None) -> None:
         spec = job.spec
         with job.lock:
             job.finished = True
