@@ -265,7 +265,7 @@ def test_points_table_marks_a_dominated_point_and_names_the_dominating_one(studi
     ],
 )
 def test_parse_target_names_the_field_and_its_range(texts, message):
-    from cop_app.app.controller import parse_target
+    from cop_app.app.target import parse_target
     from cop_app.config import load_preset
 
     t = load_preset("demo").trajectory

@@ -7,7 +7,7 @@
 * :func:`populate_front_plots` (plots window, *Front* tab): the parallel-coordinates view of every
   computed point and the hypervolume history.
 
-The panels only read :class:`~cop_app.app.front_sweep.FrontNavigator` (``studio.front``) and the
+The panels only read :class:`~cop_app.app.front_navigator.FrontNavigator` (``studio.front``) and the
 state; the figures come from :mod:`cop_app.evaluation.front_plots`.
 """
 

@@ -30,6 +30,10 @@ DEFAULT_SHOWN = ("init", "e2log", "sis", "cop")
 """Trajectories drawn and compared by default: the paper's four kinds (Sec. IV)."""
 
 
+PARTS = ("problem", "status", "progress", "points", "selection", "scene", "plots", "weights", "error")
+"""Parts of the page a change can concern (the drawing thread redraws only the panels of those)."""
+
+
 def point_name(point_id: int) -> str:
     """Trajectory name of a stored user point."""
     return f"point-{int(point_id)}"
@@ -60,6 +64,17 @@ def simplex_rescale(weights, index: int, value: float) -> tuple[float, float, fl
     out = np.clip(out, 0.0, 1.0)
     out[others[-1]] = max(0.0, 1.0 - out[index] - out[others[0]])  # exact sum despite rounding
     return float(out[0]), float(out[1]), float(out[2])
+
+
+def infeasible_reason(stage: StageResult) -> str:
+    """Why a result is no candidate ("" if it is one): status infeasible (the violated envelope
+    limits, from the optimiser's message) or another unusable status."""
+    res = stage.result
+    if res.status == "infeasible":
+        return res.message or "infeasible: a flight-envelope limit is violated"
+    if not res.ok:
+        return f"{res.status}: {res.message}" if res.message else res.status
+    return ""
 
 
 @dataclass

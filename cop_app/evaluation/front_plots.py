@@ -93,7 +93,7 @@ def parallel_coordinates_figure(
     coloured by F_E2LOG (dark = low), infeasible ones grey and dashed, the selection red and thick.
 
     Args:
-        points: the computed front (:func:`cop_app.app.front_sweep.computed_front`).
+        points: the computed front (:func:`cop_app.app.front_points.computed_front`).
         selected: the name of the selected point.
     """
     pts = list(points)

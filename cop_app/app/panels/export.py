@@ -6,11 +6,11 @@ import html
 
 import viser
 
-from cop_app.app.controller import Studio, infeasible_reason
+from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     Panel,
 )
-from cop_app.app.state import AppState
+from cop_app.app.state import AppState, infeasible_reason
 from cop_app.evaluation import plots
 
 EXPORT_FORMATS = {"Sampled CSV (reference + flight)": "csv", "Polynomial CSV (Crazyswarm)": "poly"}

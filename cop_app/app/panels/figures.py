@@ -7,14 +7,14 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from cop_app.app.controller import Studio, infeasible_reason
+from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     PLOTS_WIDTH_PX,
     Panel,
     _empty_figure,
 )
 from cop_app.app.panels.page import figure_download_script, install_deferred_plotly, run_javascript
-from cop_app.app.state import AppState
+from cop_app.app.state import AppState, infeasible_reason
 from cop_app.evaluation import plots
 from cop_app.planning.pipeline import SINGLE_STAGES
 

@@ -9,12 +9,12 @@ import io
 import numpy as np
 import viser
 
-from cop_app.app.controller import Studio, infeasible_reason
+from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     Panel,
     _short,
 )
-from cop_app.app.state import AppState
+from cop_app.app.state import AppState, infeasible_reason
 from cop_app.evaluation import plots
 from cop_app.planning import tchebycheff as tch
 from cop_app.planning.optimize import STATUS_OK

@@ -6,12 +6,13 @@ import html
 
 import viser
 
-from cop_app.app.controller import TARGET_FIELDS, TARGET_UNITS, Studio
+from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     Panel,
     _user,
 )
 from cop_app.app.state import AppState
+from cop_app.app.target import TARGET_FIELDS, TARGET_UNITS
 from cop_app.config import available_presets
 
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from cop_app.app.controller import Studio, infeasible_reason
+from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     Panel,
 )
 from cop_app.app.scene import SceneView
+from cop_app.app.state import infeasible_reason
 
 
 def populate_scene(scene: SceneView, studio: Studio) -> Panel:

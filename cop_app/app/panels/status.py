@@ -7,7 +7,7 @@ import html
 import numpy as np
 import viser
 
-from cop_app.app.controller import Studio, infeasible_reason
+from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     Panel,
     _elapsed,
@@ -16,7 +16,7 @@ from cop_app.app.panels.common import (
     _user,
     trajectory_option,
 )
-from cop_app.app.state import AppState
+from cop_app.app.state import AppState, infeasible_reason
 from cop_app.evaluation import plots
 from cop_app.planning.pipeline import STAGES
 from cop_app.vocabulary import JobState
