@@ -274,7 +274,7 @@ def measure_in_process(context, preset: str, store: str, workers: int, repeats: 
         page.evaluate(WATCH_JS)
         time.sleep(4.0)  # the deferred warm-up of the workers
         studio.jobs.wait_idle(120)
-        app.scene.playing = False  # the flying quadrotor costs software WebGL most of its frames
+        app.scene.animation.playing = False  # the flying quadrotor costs software WebGL most of its frames
         out.update(measure_second_tab(context, app, repeats))
         page.bring_to_front()
         page.get_by_role("tab", name="Tracking", exact=True).click()

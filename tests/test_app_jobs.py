@@ -190,38 +190,40 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
     """The 3-D Pareto scatter: a sphere per point at (F - F^O)/(F^N - F^O); a click selects it."""
     import viser
 
-    from cop_app.app.scene import PARETO_SIZE, SceneView, pareto_origin
+    from cop_app.app.scene import SceneView
+    from cop_app.app.scene_pareto import PARETO_SIZE, pareto_origin
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         view = SceneView(server)
+        spheres = view.pareto.handles  # the inset's scene nodes by name (cleared in place)
         with studio.state.lock:
             plan, problem = studio.state.plan, studio.state.problem
             points = {n: st.F for n, st in studio.state.stages.items() if n != "init"}
         view.draw_pareto(problem, points, plan.utopia, plan.nadir, None, studio.select)
-        assert set(points) <= set(view.pareto)
+        assert set(points) <= set(spheres)
         t = problem.trajectory
         origin = pareto_origin(problem)
         assert origin[0] > t.box_position_high[0]  # beside the admissible box, not inside it
-        pi_pos = (np.asarray(view.pareto["pi"].position) - origin) / PARETO_SIZE
+        pi_pos = (np.asarray(spheres["pi"].position) - origin) / PARETO_SIZE
         assert pi_pos[0] == pytest.approx(0.0, abs=1e-6)  # the Pi-optimal point defines F_Pi's utopia
-        e2_pos = (np.asarray(view.pareto["e2log"].position) - origin) / PARETO_SIZE
+        e2_pos = (np.asarray(spheres["e2log"].position) - origin) / PARETO_SIZE
         assert e2_pos[2] == pytest.approx(0.0, abs=1e-6)
-        view.pareto_callbacks["sis"]()
+        view.pareto.callbacks["sis"]()
         wait_for(lambda: studio.state.selected == "sis", 10, "selection by a click on the SIS sphere")
         # a point worse than COP in every objective is drawn as a wireframe; COP stays solid
         view.draw_pareto(
             problem, {**points, "point-999": points["cop"] + 1.0}, plan.utopia, plan.nadir, None, studio.select
         )
-        assert view.pareto["point-999"].wireframe and not view.pareto["cop"].wireframe
+        assert spheres["point-999"].wireframe and not spheres["cop"].wireframe
         # the inset's lines are in screen pixels (world units drew 1.5 m wide lines: a grey blob)
-        assert view.pareto["_axes"].thickness_units == "screen" and view.pareto["_axes"].thickness <= 3
+        assert spheres["_axes"].thickness_units == "screen" and spheres["_axes"].thickness <= 3
         # an infeasible point is grey; the selection is larger and labelled
         view.draw_pareto(problem, points, plan.utopia, plan.nadir, "sis", studio.select, frozenset({"pi"}))
-        assert tuple(view.pareto["pi"].color) == (170, 170, 170)
-        assert view.pareto["sis"].radius > view.pareto["cop"].radius and view.pareto["_selected"].text == "SIS"
+        assert tuple(spheres["pi"].color) == (170, 170, 170)
+        assert spheres["sis"].radius > spheres["cop"].radius and spheres["_selected"].text == "SIS"
         view.draw_pareto(problem, {}, None, None, None, studio.select)  # a new problem clears it
-        assert not view.pareto
+        assert not spheres
     finally:
         server.stop()
 
@@ -286,7 +288,7 @@ def test_a_bad_target_text_changes_nothing(studio):
 
 def test_fit_camera_keeps_every_corner_in_the_view():
     """Project the box corners through the pinhole camera that fit_camera returns (independent oracle)."""
-    from cop_app.app.scene import fit_camera
+    from cop_app.app.scene_camera import fit_camera
 
     lo, hi = np.array([-1.0, -1.0, -1.0]), np.array([5.6, 3.0, 2.0])
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -307,7 +309,7 @@ def test_fit_camera_keeps_every_corner_in_the_view():
 
 
 def test_tube_rings_are_capped_and_marked():
-    from cop_app.app.scene import RING_SIDES, tube_segments
+    from cop_app.app.scene_geometry import RING_SIDES, tube_segments
 
     r = np.column_stack([np.linspace(0, 2, 50), np.zeros(50), np.ones(50)])
     radius = np.where(np.arange(50) < 25, 0.1, 5.0)

@@ -19,7 +19,7 @@ import pytest
 from browser_helpers import ARTIFACTS, BROWSER_MARKS, chromium_context, open_dashboard, screenshot_on_failure, wait_for
 from PIL import Image
 
-from cop_app.app.scene import fit_camera
+from cop_app.app.scene_camera import fit_camera
 
 pytestmark = BROWSER_MARKS
 
@@ -83,7 +83,7 @@ def project(camera, point, width: float, height: float) -> tuple[float, float]:
 
 def pause(page, app) -> None:
     """Pause the flying quadrotor (software WebGL renders a few frames a second while it plays)."""
-    app.scene.playing = False
+    app.scene.animation.playing = False
     app.panels["animation"].handles["play"].label = "Play"
 
 
@@ -152,7 +152,8 @@ def test_page_loads_and_draws_the_scene(page, app):
     tab(page, "Pareto")
     page.locator(".cop-points td", has_text="Θ-optimal").first.wait_for()  # the computed-points table
     assert set(app.scene.curves) >= {"init", "e2log", "sis"}  # the default comparison set, drawn
-    assert app.scene.selected == "cop" and app.scene.quad.visible  # flying the selection, drawn by λ_min colour
+    flying = app.scene.animation.quad.visible  # flying the selection, drawn by λ_min colour
+    assert app.scene.selected == "cop" and flying
     assert app.scene.curves["sis"].visible and "pi" not in app.scene.curves  # hidden ones: no scene node
 
 
@@ -268,8 +269,11 @@ def test_a_15_step_drag_with_auto_compute_starts_one_computation(page, app):
 
 
 def _sphere_pixels(app, client, canvas) -> dict[str, tuple[float, float]]:
-    names = [n for n in app.scene.pareto if not n.startswith("_")]
-    return {n: project(client.camera, app.scene.pareto[n].position, canvas["width"], canvas["height"]) for n in names}
+    names = [n for n in app.scene.pareto.handles if not n.startswith("_")]
+    return {
+        n: project(client.camera, app.scene.pareto.handles[n].position, canvas["width"], canvas["height"])
+        for n in names
+    }
 
 
 def _patch_distance(page, canvas, uv, colour, path) -> float:
@@ -304,7 +308,7 @@ def test_the_inset_draws_coloured_points_and_a_click_selects_one(app, browser_co
             except AssertionError as exc:
                 raise AssertionError(f"{viewport}: camera at {cam.position}, fitted {position}") from exc
             canvas = inset_page.locator("canvas").last.bounding_box()
-            names = [n for n in app.scene.pareto if not n.startswith("_")]
+            names = [n for n in app.scene.pareto.handles if not n.startswith("_")]
             assert len(names) >= 5
             selected = app.studio.state.selected
             shot = ARTIFACTS / f"inset-patch-{viewport['width']}.png"
@@ -326,7 +330,7 @@ def test_the_inset_draws_coloured_points_and_a_click_selects_one(app, browser_co
                     if n != selected
                 }
                 name = max(clearance, key=clearance.get)
-                colour = [int(c) for c in app.scene.pareto[name].color]
+                colour = [int(c) for c in app.scene.pareto.handles[name].color]
                 distance = _patch_distance(pg, canvas, pixels[name], colour, shot)
                 found.update(name=name, uv=pixels[name], why=f"{name}: closest pixel {distance:.0f} from {colour}")
                 return distance < 90
@@ -366,7 +370,7 @@ def test_a_preset_switch_clears_the_scatter(page, app):
         wait_for(lambda: app.studio.state.preset_name == other, 30, "the preset switch")
         page.wait_for_function(f"() => ({PARETO_TRACES_JS})() === 0", timeout=60_000)
         page.get_by_text("No points for this problem yet").first.wait_for()
-        assert not [n for n in app.scene.pareto if not n.startswith("_")]  # the 3-D inset is cleared too
+        assert not [n for n in app.scene.pareto.handles if not n.startswith("_")]  # the 3-D inset is cleared too
     finally:
         choose(page, "Preset", "demo")
         wait_for(lambda: app.studio.state.preset_name == "demo" and app.studio.state.plan is not None, 60, "demo back")
@@ -400,14 +404,14 @@ def test_a_bad_target_field_shows_an_error_and_apply_does_nothing(page, app):
 
 
 def test_space_plays_and_pauses(page, app):
-    app.scene.playing = True
+    app.scene.animation.playing = True
     app.panels["animation"].handles["play"].label = "Pause"
     page.wait_for_function("() => document.title === 'COP Studio'")  # the page script is installed
     page.evaluate("() => document.activeElement && document.activeElement.blur()")  # not typing in a field
     page.keyboard.press("Space")
-    wait_for(lambda: not app.scene.playing, 30, "space to pause")
+    wait_for(lambda: not app.scene.animation.playing, 30, "space to pause")
     page.keyboard.press("Space")
-    wait_for(lambda: app.scene.playing, 30, "space to play")
+    wait_for(lambda: app.scene.animation.playing, 30, "space to play")
     pause(page, app)
 
 

@@ -13,6 +13,9 @@ from cop_app.app.scene import SceneView
 from cop_app.app.state import AppState
 
 SPEEDS = {"0.25×": 0.25, "0.5×": 0.5, "1×": 1.0, "2×": 2.0}
+CLOCK_STEP_S = 0.1
+"""While playing, the time slider and the clock follow the flight in steps of this much flight time
+(10 Hz is plenty for them)."""
 
 
 def populate_animation_panel(
@@ -20,6 +23,18 @@ def populate_animation_panel(
 ) -> Panel:
     """Play/pause (also the space bar; in ``play_folder`` if given, e.g. the always visible status
     folder, so that the key finds it whatever tab is open), time scrubber, speed, fit-all camera."""
+    h = _animation_controls(server, state, play_folder)
+    _wire_animation_controls(h, scene)
+    return Panel(
+        "animation",
+        frozenset({"problem"}),
+        _AnimationDraw(h, studio),
+        {"play": h["play"], "time": h["time"], "clock": h["clock"], "fit": h["fit"]},
+    )
+
+
+def _animation_controls(server: viser.ViserServer, state: AppState, play_folder) -> dict:
+    """The controls by name: ``play`` (in ``play_folder`` if given), ``time``, ``speed``, ``clock``, ``fit``."""
     with play_folder if play_folder is not None else server.gui.add_folder("Animation"):
         play = server.gui.add_button(
             "Pause", color="gray", hint="Play or pause the quadrotor flying the selection (space bar)"
@@ -36,26 +51,33 @@ def populate_animation_panel(
         fit = server.gui.add_button(
             "Fit all in view", color="gray", hint="Point this tab's camera at the box, the curves and the Pareto inset"
         )
+    return {"play": play, "time": time_slider, "speed": speed, "clock": clock, "fit": fit}
 
-    @play.on_click
+
+def _wire_animation_controls(h: dict, scene: SceneView) -> None:
+    """Play/pause, scrubbing (pauses), speed and fit-all drive the scene; the playing flight moves
+    the time slider and the clock."""
+    animation = scene.animation
+
+    @h["play"].on_click
     def _(event) -> None:
-        scene.playing = not scene.playing
-        play.label = "Pause" if scene.playing else "Play"
+        animation.playing = not animation.playing
+        h["play"].label = "Pause" if animation.playing else "Play"
 
-    @time_slider.on_update
+    @h["time"].on_update
     def _(event) -> None:
         if not _user(event):
             return
-        scene.playing = False
-        play.label = "Play"
-        scene.set_time(float(event.target.value))
-        clock.content = f"t = {scene.time_s:.2f} s"
+        animation.playing = False
+        h["play"].label = "Play"
+        animation.set_time(float(event.target.value))
+        h["clock"].content = f"t = {animation.time_s:.2f} s"
 
-    @speed.on_update
+    @h["speed"].on_update
     def _(event) -> None:
-        scene.speed = SPEEDS.get(event.target.value, 1.0)
+        animation.speed = SPEEDS.get(event.target.value, 1.0)
 
-    @fit.on_click
+    @h["fit"].on_click
     def _(event) -> None:
         if event.client is not None:
             scene.fit_all([event.client])
@@ -63,19 +85,22 @@ def populate_animation_panel(
     last = {"shown": -1.0}
 
     def on_tick(t_s: float) -> None:
-        if abs(t_s - last["shown"]) >= 0.1:  # 10 Hz is plenty for the slider and the clock
+        if abs(t_s - last["shown"]) >= CLOCK_STEP_S:
             last["shown"] = t_s
-            time_slider.value = round(t_s, 2)
-            clock.content = f"t = {t_s:.2f} s"
+            h["time"].value = round(t_s, 2)
+            h["clock"].content = f"t = {t_s:.2f} s"
 
-    scene.on_tick = on_tick
+    animation.on_tick = on_tick
 
-    def draw() -> None:
-        with studio.state.lock:
-            duration = float(studio.state.problem.trajectory.duration_s)
-        if float(time_slider.max) != duration:
-            time_slider.max = duration
 
-    return Panel(
-        "animation", frozenset({"problem"}), draw, {"play": play, "time": time_slider, "clock": clock, "fit": fit}
-    )
+class _AnimationDraw:
+    """Redraws the *Animation* folder: the time slider spans the problem's trajectory duration."""
+
+    def __init__(self, h: dict, studio: Studio):
+        self.h, self.studio = h, studio
+
+    def __call__(self) -> None:
+        with self.studio.state.lock:
+            duration = float(self.studio.state.problem.trajectory.duration_s)
+        if float(self.h["time"].max) != duration:
+            self.h["time"].max = duration

@@ -11,7 +11,8 @@ from cop_app.app.controller import Studio
 from cop_app.app.panels.common import (
     Panel,
 )
-from cop_app.app.scene import TUBE_MAX_RADIUS_M, SceneView, lambda_scale
+from cop_app.app.scene import TUBE_MAX_RADIUS_M, SceneView
+from cop_app.app.scene_geometry import lambda_scale
 from cop_app.app.state import AppState
 from cop_app.evaluation import plots
 
