@@ -185,6 +185,38 @@ def build_app(
         token: a per-run token every websocket must carry (``"auto"``: a random one), or ``None``.
         port_auto: take the next free port if ``port`` is in use (else :class:`BindError`).
     """
+    server, port, token = _start_server(host, port, token, port_auto)
+    try:
+        install_guards(server, AccessPolicy(host=host, port=port, token=token))
+        studio = Studio(preset, workers=workers, store=store, front_sweep=True)  # front: sweep after a plan
+    except BaseException:
+        server.stop()
+        raise
+    scene, panel_list = _control_panels(server, studio)
+    drawers, all_panels = _start_drawing(server, studio, panel_list)
+    scene.start()
+    app = App(
+        server=server,
+        studio=studio,
+        scene=scene,
+        panels={p.name: p for p in all_panels},
+        port=server.get_port(),
+        host=host,
+        _drawers=drawers,
+        token=token,
+    )
+    log.info("COP Studio at %s (preset %s, %d workers, store %s)", app.url, preset, workers, studio.store.path)
+    return app
+
+
+def _start_server(
+    host: str, port: int, token: str | None, port_auto: bool
+) -> tuple[viser.ViserServer, int, str | None]:
+    """The web server on the checked address: ``(server, port, token)`` (``"auto"``: a random token).
+
+    A bind beyond loopback is warned about; the address is checked (:func:`check_bind`) before
+    viser binds it, and a port taken in between is refused, never moved silently.
+    """
     if host not in LOOPBACK and not _is_loopback(host):
         log.warning(
             "binding to %s: anyone who can reach this address can run jobs on this machine%s",
@@ -198,13 +230,14 @@ def build_app(
     if server.get_port() != port:  # taken between the check and the bind: refuse, never move silently
         server.stop()
         raise BindError(f"--port: {port} was taken while starting; choose another --port or add --port-auto")
-    try:
-        install_guards(server, AccessPolicy(host=host, port=port, token=token))
-        studio = Studio(preset, workers=workers, store=store, front_sweep=True)  # front: sweep after a plan
-    except BaseException:
-        server.stop()
-        raise
-    scene, panel_list = _control_panels(server, studio)
+    return server, port, token
+
+
+def _start_drawing(
+    server: viser.ViserServer, studio: Studio, panel_list: list[panels.Panel]
+) -> tuple[list[Drawer], list[panels.Panel]]:
+    """The two drawing threads, started: the controls and scene (``panel_list``), then the plots
+    window; returns ``(drawers, every panel)``."""
     # Two drawing threads: rebuilding plotly figures (~0.1-1 s) never delays the controls or the scene.
     fast = Drawer("controls", panel_list, server, studio, notify_errors=True)
     studio.subscribe(fast.invalidate)  # changes from now on are drawn (the thread starts below)
@@ -216,19 +249,7 @@ def build_app(
     slow.invalidate(set(plots_panel.parts) | set(front_plots.parts))
     for drawer in (fast, slow):
         drawer.start()
-    scene.start()
-    app = App(
-        server=server,
-        studio=studio,
-        scene=scene,
-        panels={p.name: p for p in [*panel_list, plots_panel, front_plots]},
-        port=server.get_port(),
-        host=host,
-        _drawers=[fast, slow],
-        token=token,
-    )
-    log.info("COP Studio at %s (preset %s, %d workers, store %s)", app.url, preset, workers, studio.store.path)
-    return app
+    return [fast, slow], [*panel_list, plots_panel, front_plots]
 
 
 def _control_panels(server: viser.ViserServer, studio: Studio) -> tuple[SceneView, list[panels.Panel]]:

@@ -107,6 +107,18 @@ def status_markdown(s: AppState) -> str:
 
 def populate_status_panel(server: viser.ViserServer, state: AppState, studio: Studio) -> Panel:
     """Top of the control panel: status line, progress bar, the selected trajectory, Cancel."""
+    h = _status_controls(server)
+    _wire_status_controls(h, studio)
+    return Panel(
+        "status",
+        frozenset({"status", "progress", "points", "selection", "problem", "error"}),
+        _StatusDraw(h, studio),
+        h,
+    )
+
+
+def _status_controls(server: viser.ViserServer) -> dict:
+    """The controls by name: ``status``, ``progress``, ``trajectory`` (the selection), ``cancel``, ``folder``."""
     with server.gui.add_folder("Status", order=0) as folder:
         status = server.gui.add_markdown("Starting…")
         bar = server.gui.add_progress_bar(0.0, animated=False)
@@ -119,8 +131,13 @@ def populate_status_panel(server: viser.ViserServer, state: AppState, studio: St
         cancel = server.gui.add_button(
             "Cancel", color="red", hint="Stop the running plan, point and evaluations (finished stages are kept)"
         )
+    return {"status": status, "progress": bar, "trajectory": selected, "cancel": cancel, "folder": folder}
 
-    @selected.on_update
+
+def _wire_status_controls(h: dict, studio: Studio) -> None:
+    """Choosing a trajectory selects it; Cancel cancels the running jobs."""
+
+    @h["trajectory"].on_update
     def _(event) -> None:
         if not _user(event):
             return
@@ -129,12 +146,20 @@ def populate_status_panel(server: viser.ViserServer, state: AppState, studio: St
         if event.target.value in by_label:
             studio.select(by_label[event.target.value])
 
-    @cancel.on_click
+    @h["cancel"].on_click
     def _(event) -> None:
         studio.cancel()
 
-    def draw() -> None:
-        s = studio.state
+
+class _StatusDraw:
+    """Redraws the *Status* folder: the status line, the progress bar (animated while a job runs or
+    waits), the trajectory options and the selection, Cancel enabled only while busy."""
+
+    def __init__(self, h: dict, studio: Studio):
+        self.h, self.studio = h, studio
+
+    def __call__(self) -> None:
+        h, s = self.h, self.studio.state
         with s.lock:
             text = status_markdown(s)
             names = s.names()
@@ -143,22 +168,16 @@ def populate_status_panel(server: viser.ViserServer, state: AppState, studio: St
             value = trajectory_option(sel) if sel in names else options[0]
             progress = _progress_fraction(s)
             busy = any(js.state.active or js.state == JobState.QUEUED for js in s.jobs.values())
-        status.content = text
-        bar.value = float(np.clip(progress * 100.0, 0.0, 100.0))
-        bar.animated = busy
+        h["status"].content = text
+        h["progress"].value = float(np.clip(progress * 100.0, 0.0, 100.0))
+        h["progress"].animated = busy
+        selected, cancel = h["trajectory"], h["cancel"]
         if tuple(selected.options) != tuple(options):
             selected.options = options
         if selected.value != value:
             selected.value = value
         if cancel.disabled == busy:
             cancel.disabled = not busy
-
-    return Panel(
-        "status",
-        frozenset({"status", "progress", "points", "selection", "problem", "error"}),
-        draw,
-        {"status": status, "progress": bar, "trajectory": selected, "cancel": cancel, "folder": folder},
-    )
 
 
 def _progress_fraction(s: AppState) -> float:

@@ -25,6 +25,13 @@ WEIGHT_HINTS = (
 
 def populate_weights_panel(server: viser.ViserServer, state: AppState, studio: Studio) -> Panel:
     """Weights on the simplex, ρ on a log scale, Compute point."""
+    h = _weights_controls(server, state)
+    _wire_weights_controls(h, studio)
+    return Panel("weights", frozenset({"weights"}), _WeightsDraw(h, studio), h)
+
+
+def _weights_controls(server: viser.ViserServer, state: AppState) -> dict:
+    """The controls by name: ``weights`` (three sliders), ``rho``, ``summary``, ``auto``, ``compute``."""
     with server.gui.add_folder("Weights"):
         sliders = [
             server.gui.add_slider(label, min=0.0, max=1.0, step=0.01, initial_value=round(float(w), 2), hint=hint)
@@ -50,41 +57,48 @@ def populate_weights_panel(server: viser.ViserServer, state: AppState, studio: S
         compute = server.gui.add_button(
             "Compute point", hint="Minimise the utility with these w and ρ, from the nearest computed point"
         )
+    return {"weights": sliders, "rho": rho, "summary": summary, "auto": auto, "compute": compute}
 
-    on_user_values(sliders, lambda index, value: studio.set_weight(index, value))  # looked up per call
 
-    @rho.on_update
+def _wire_weights_controls(h: dict, studio: Studio) -> None:
+    """A weight slider moves one weight (the others rescale), ρ, Auto-compute, Compute point."""
+    on_user_values(h["weights"], lambda index, value: studio.set_weight(index, value))  # looked up per call
+
+    @h["rho"].on_update
     def _(event) -> None:
         if _user(event):
             studio.set_log10_rho(float(event.target.value))
 
-    @auto.on_update
+    @h["auto"].on_update
     def _(event) -> None:
         if _user(event):
             studio.set_auto_compute(bool(event.target.value))
 
-    @compute.on_click
+    @h["compute"].on_click
     def _(event) -> None:
         studio.request_point()
 
-    def draw() -> None:
-        s = studio.state
+
+class _WeightsDraw:
+    """Redraws the *Weights* folder: the sliders follow the state's weights and ρ (a slider within
+    half a step of its value is left alone, so a drag is not fought), the summary line."""
+
+    def __init__(self, h: dict, studio: Studio):
+        self.h, self.studio = h, studio
+
+    def __call__(self) -> None:
+        h, s = self.h, self.studio.state
         with s.lock:
             weights, log_rho, rho_value, on = s.weights, s.log10_rho, s.rho, s.auto_compute
-        for slider, w in zip(sliders, weights, strict=True):
+        for slider, w in zip(h["weights"], weights, strict=True):
             if abs(float(slider.value) - w) > 0.005:
                 slider.value = round(w, 2)
-        if abs(float(rho.value) - log_rho) > 1e-9:
-            rho.value = log_rho
-        if auto.value != on:
-            auto.value = on
-        summary.content = (
+        if abs(float(h["rho"].value) - log_rho) > 1e-9:
+            h["rho"].value = log_rho
+        if h["auto"].value != on:
+            h["auto"].value = on
+        h[
+            "summary"
+        ].content = (
             f"w = ({weights[0]:.3f}, {weights[1]:.3f}, {weights[2]:.3f}) [–], Σw = 1 · **ρ = {rho_value:.2e}** [–]"
         )
-
-    return Panel(
-        "weights",
-        frozenset({"weights"}),
-        draw,
-        {"weights": sliders, "rho": rho, "summary": summary, "auto": auto, "compute": compute},
-    )
