@@ -200,7 +200,7 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
         with studio.state.lock:
             plan, problem = studio.state.plan, studio.state.problem
             points = {n: st.F for n, st in studio.state.stages.items() if n != "init"}
-        view.draw_pareto(problem, points, plan.utopia, plan.nadir, None, studio.select)
+        view.pareto.draw(problem, points, plan.utopia, plan.nadir, None, studio.select)
         assert set(points) <= set(spheres)
         t = problem.trajectory
         origin = pareto_origin(problem)
@@ -212,17 +212,17 @@ def test_pareto_inset_spheres_are_placed_by_objectives_and_select_on_click(studi
         view.pareto.callbacks["sis"]()
         wait_for(lambda: studio.state.selected == "sis", 10, "selection by a click on the SIS sphere")
         # a point worse than COP in every objective is drawn as a wireframe; COP stays solid
-        view.draw_pareto(
+        view.pareto.draw(
             problem, {**points, "point-999": points["cop"] + 1.0}, plan.utopia, plan.nadir, None, studio.select
         )
         assert spheres["point-999"].wireframe and not spheres["cop"].wireframe
         # the inset's lines are in screen pixels (world units drew 1.5 m wide lines: a grey blob)
         assert spheres["_axes"].thickness_units == "screen" and spheres["_axes"].thickness <= 3
         # an infeasible point is grey; the selection is larger and labelled
-        view.draw_pareto(problem, points, plan.utopia, plan.nadir, "sis", studio.select, frozenset({"pi"}))
+        view.pareto.draw(problem, points, plan.utopia, plan.nadir, "sis", studio.select, frozenset({"pi"}))
         assert tuple(spheres["pi"].color) == (170, 170, 170)
         assert spheres["sis"].radius > spheres["cop"].radius and spheres["_selected"].text == "SIS"
-        view.draw_pareto(problem, {}, None, None, None, studio.select)  # a new problem clears it
+        view.pareto.draw(problem, {}, None, None, None, studio.select)  # a new problem clears it
         assert not spheres
     finally:
         server.stop()

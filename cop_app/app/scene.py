@@ -13,8 +13,8 @@ world z up (docs/DESIGN.md §1).
 * Observability: the selected curve drawn again with one colour per E2LOG window from
   ``log10 λ_min`` (viridis; dark = poorly observable, yellow = well observable).
 * Monte-Carlo overlay: a few closed-loop flights with perturbed (k_f, k_m), thin grey.
-* The Pareto inset (:mod:`cop_app.app.scene_pareto`) and the quadrotor flying the selection
-  (:mod:`cop_app.app.scene_animation`).
+* The Pareto inset (:attr:`SceneView.pareto`, :mod:`cop_app.app.scene_pareto`) and the quadrotor
+  flying the selection (:attr:`SceneView.animation`, :mod:`cop_app.app.scene_animation`).
 
 Colours and segment geometry are pure functions in :mod:`cop_app.app.scene_geometry`.
 """
@@ -139,20 +139,6 @@ class SceneView:
             except Exception:  # noqa: BLE001 - a client that just left
                 log.debug("fitting the camera of client %s failed", getattr(client, "client_id", "?"), exc_info=True)
                 continue
-
-    # ------------------------------------------------------------------ Pareto inset
-    def draw_pareto(
-        self,
-        problem,
-        points: dict[str, np.ndarray],
-        utopia,
-        nadir,
-        selected: str | None,
-        on_select,
-        infeasible: frozenset[str] | set[str] = frozenset(),
-    ) -> None:
-        """The clickable 3-D Pareto scatter beside the admissible box (:meth:`ParetoInset.draw`)."""
-        self.pareto.draw(problem, points, utopia, nadir, selected, on_select, infeasible)
 
     # ------------------------------------------------------------------ curves
     def draw_curves(self, trajectories: dict[str, Trajectory], shown: set[str], selected: str | None) -> None:
@@ -315,23 +301,8 @@ def _add_box(scene, lo: np.ndarray, hi: np.ndarray) -> None:
 
 def _add_markers(scene, start: np.ndarray, target: np.ndarray) -> None:
     """The start (green) and target (red, with its yaw as a frame) markers, labelled."""
-    scene.add_icosphere(
-        "/markers/start",
-        radius=0.05,
-        color=(60, 170, 60),
-        position=tuple(start[:3]),
-        cast_shadow=False,
-        receive_shadow=False,
-    )
-    scene.add_label("/markers/start/label", "start", position=(0.0, 0.0, 0.08), anchor="bottom-center")
-    scene.add_icosphere(
-        "/markers/target",
-        radius=0.05,
-        color=(215, 50, 40),
-        position=tuple(target[:3]),
-        cast_shadow=False,
-        receive_shadow=False,
-    )
+    _add_marker(scene, "start", (60, 170, 60), start)
+    _add_marker(scene, "target", (215, 50, 40), target)
     yaw = float(target[3])
     scene.add_frame(
         "/markers/target/yaw",
@@ -339,4 +310,16 @@ def _add_markers(scene, start: np.ndarray, target: np.ndarray) -> None:
         axes_radius=0.008,
         wxyz=(math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)),
     )
-    scene.add_label("/markers/target/label", "target", position=(0.0, 0.0, 0.08), anchor="bottom-center")
+
+
+def _add_marker(scene, name: str, colour: tuple[int, int, int], position: np.ndarray) -> None:
+    """A small sphere at ``position[:3]`` [m] with its name above it."""
+    scene.add_icosphere(
+        f"/markers/{name}",
+        radius=0.05,
+        color=colour,
+        position=tuple(position[:3]),
+        cast_shadow=False,
+        receive_shadow=False,
+    )
+    scene.add_label(f"/markers/{name}/label", name, position=(0.0, 0.0, 0.08), anchor="bottom-center")

@@ -29,7 +29,7 @@ def populate_scene(scene: SceneView, studio: Studio) -> Panel:
             drawn["problem"] = key
         scene.draw_curves(trajectories, shown, sel)
         scene.draw_selected(sel if sel in trajectories else None, trajectories.get(sel))
-        scene.draw_pareto(
+        scene.pareto.draw(
             problem,
             points,
             None if plan is None else plan.utopia,
