@@ -20,11 +20,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cop_app.app.job import Job, JobEvent, JobSpec
 from cop_app.vocabulary import JobState
@@ -80,11 +81,35 @@ class Sweep:
 
 
 class SweepScheduling:
-    """The background sweep of :class:`~cop_app.app.jobs.JobManager` (see the module docstring)."""
+    """The background sweep of :class:`~cop_app.app.jobs.JobManager` (see the module docstring).
 
+    What the host class provides is declared here: its attributes, and (for the type checker) the
+    methods the sweep calls.
+    """
+
+    workers: int
+    _cond: threading.Condition
+    _closed: bool
     _sweep: Sweep | None
+    """The running sweep (``None``: none)."""
+    _finished_sweeps: list[Sweep]
+    """Finished sweeps whose ``on_finished`` is still to be called (outside the condition)."""
     last_sweep: SweepStatus | None
     """Status of the latest background sweep (running or finished)."""
+
+    if TYPE_CHECKING:
+
+        def _start_locked(self, kind: str, spec: JobSpec) -> Job | None: ...
+
+        def _run_callbacks(self, job: Job, future: Future, exc: BaseException | None) -> None: ...
+
+        def _emit(self, event: JobEvent) -> None: ...
+
+        def _emit_later(self, event: JobEvent) -> None: ...
+
+        def _flush_events(self) -> None: ...
+
+        def _foreground_busy_locked(self, kinds: tuple[str, ...]) -> bool: ...
 
     def start_sweep(
         self,

@@ -81,7 +81,7 @@ class FrontSweep:
         self.plan = SweepPlan(grid, order, rho, step)
         problem_dict = problem.to_dict()
         stages = {n: s.to_payload() for n, s in plan.stages.items()}
-        items = [_GridPoint(self, plan, problem_dict, stages, i, rho, step).item() for i in order]
+        items = [_GridPoint(self, plan, problem_dict, stages, i, grid[i], rho, step).item() for i in order]
         return self.jobs.start_sweep(
             items,
             parallel=parallel,
@@ -98,10 +98,13 @@ class FrontSweep:
 class _GridPoint:
     """One grid point of a sweep: skipped if the store has it already, else computed and stored."""
 
-    def __init__(self, sweep: FrontSweep, plan: PlanResult, problem_dict: dict, stages: dict, index: int, rho, step):
+    def __init__(
+        self, sweep: FrontSweep, plan: PlanResult, problem_dict: dict, stages: dict, index: int, weights, rho, step
+    ):
         self.sweep, self.plan, self.problem_dict, self.stages = sweep, plan, problem_dict, stages
         self.index, self.rho, self.step = index, rho, step
-        self.weights = tuple(float(v) for v in sweep.plan.grid[index])
+        self.weights = tuple(float(v) for v in weights)
+        """(3,) the grid point's weights (``grid[index]``)."""
 
     def item(self) -> SweepItem:
         return SweepItem(self.index, self.build)

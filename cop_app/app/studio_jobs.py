@@ -219,7 +219,7 @@ class ItemKind:
     """Store blob name of one result."""
     result_key: str
     """Key of the worker's final result holding ``{name: payload}``."""
-    store_in: Callable[[AppState, str, dict], None]
+    store_in: Callable[[AppState, str, dict], object]
     """Puts one payload in the state."""
     parts: tuple[str, ...]
     """Parts of the page a new result changes."""
