@@ -3,8 +3,8 @@
 :class:`JobSpec` is what a caller hands to :class:`~cop_app.app.jobs.JobManager` (a top-level
 worker function, its arguments, and the callbacks its results go to); :class:`JobEvent` is what
 the manager reports about a kind's state (:class:`~cop_app.vocabulary.JobState`). :class:`Job`
-(a started job) and :class:`Request` (a request waiting in its kind's slot) are the manager's own
-bookkeeping, shared with the background sweep (:mod:`cop_app.app.background_sweep`).
+(a started job, a slot's or a sweep item's, :mod:`cop_app.app.background_sweep`) and
+:class:`Request` (a request waiting in its kind's slot) are the manager's own bookkeeping.
 """
 
 from __future__ import annotations
