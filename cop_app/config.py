@@ -45,7 +45,7 @@ def data_dir(name: str) -> Path:
 PRESET_DIR = data_dir("presets")
 """Presets shipped with COP Studio (``presets/*.toml``)."""
 
-MODEL_VERSION = "cop-model-3"
+MODEL_VERSION = "cop-model-4"
 """Bumped whenever a change to the numerics changes results. Displayed as is; result keys use
 :func:`model_version`, which adds a hash of :data:`RESULT_CONSTANTS`."""
 

@@ -66,6 +66,28 @@ def test_each_family_gradient_matches_central_differences(family):
     np.testing.assert_allclose(Jx, fd, rtol=1e-5, atol=1e-6 * np.abs(Jx).max())
 
 
+def test_reference_yaw_rate_term_is_the_flatness_body_yaw_rate():
+    """The reference's yaw-rate term is omega_z of the flatness attitude (cop_app.core.flatness, built
+    from rotation-matrix derivatives), which is what the export's feasibility check reads, not the
+    yaw angle's rate: at 40 degrees of tilt they differ by more than 10 %."""
+    from cop_app.core.flatness import flat_state
+
+    preset = load_preset("demo")
+    limit = preset.envelope.yaw_rate_max_rad_s
+    rng = np.random.default_rng(11)
+    M = 40
+    refs = [rng.normal(size=(4, M)) * s for s in (1.0, 1.0, 4.0, 6.0)]
+    refs[0][3] = rng.uniform(-np.pi, np.pi, M)
+    Z, U = np.zeros((16, M)), np.full((4, M), 5e3)
+    Z[6] = 1.0
+    term = envelope.symbolic_terms(preset, Z, U, *refs)["yaw_rate"][1]
+    flat = flat_state(
+        refs[2][:3].T, refs[3][:3].T, refs[0][3], refs[1][3], mass_kg=1.0, gravity_m_s2=preset.vehicle.gravity_m_s2
+    )
+    np.testing.assert_allclose(term, (flat.omega_body[:, 2] / limit) ** 2 - 1.0, rtol=1e-10, atol=1e-12)
+    assert np.max(np.abs(np.abs(flat.omega_body[:, 2]) - np.abs(refs[1][3])) / np.abs(refs[1][3])) > 0.1
+
+
 def test_graph_maxima_agree_with_the_numpy_measure(demo):
     """The compiled per-family maxima are the normalised NumPy measurements of the same flight."""
     preset, flight = demo
@@ -208,6 +230,17 @@ def _check_exported_stages(preset_name: str, **planning) -> None:
         assert np.all(r_d >= lo - 0.01) and np.all(r_d <= hi + 0.01), f"{preset_name} {name}: reference leaves the box"
         lag = np.linalg.norm(r - r_d, axis=1).max()
         assert lag <= e_max * 1.001, f"{preset_name} {name}: lags its reference by {lag:.3f} m > {e_max} m"
+        # what the planner accepted, the export's own feasibility check (flatness attitude) accepts
+        report = export.feasibility_report(result.preset, st.z, result.start, result.target)
+        tolerated = [v for v in report.violations if not _within_solver_tolerance(report, v)]
+        assert not tolerated, f"{preset_name} {name}: {tolerated}"
+
+
+def _within_solver_tolerance(report, violation: str) -> bool:
+    """A violated export limit within the planner's tolerance (0.1 % of the limit, as
+    :func:`envelope.violations`)."""
+    check = report.check(violation.split(":")[0])
+    return abs(check.margin) <= 1e-3 * abs(check.limit)
 
 
 def test_every_demo_stage_exports_a_flight_inside_the_box_and_near_its_reference():

@@ -20,8 +20,16 @@ with the flight's acceleration :math:`a = (k_f \sum u / m) R e_3 - g e_3`, tilt
 reference's thrust direction :math:`b_{3,d} = t/\|t\|`, :math:`t = \ddot r_d + g e_3`, tilt
 :math:`\cos\theta_d = t_z / \|t\|` and roll/pitch rate magnitude
 :math:`\|\dot b_{3,d}\| = \sqrt{\|\dddot r_d\|^2 - (b_{3,d}^\top \dddot r_d)^2} / \|t\|` (exact: the
-body x-y rate of the reference attitude); its yaw rate is taken as :math:`\dot\psi_d` (exact at zero
-tilt).
+body x-y rate of the reference attitude), and its body yaw rate, for the heading convention of
+:mod:`cop_app.core.flatness` (:math:`b_{2,d} \parallel b_{3,d} \times h`, :math:`h = (\cos\psi_d,
+\sin\psi_d, 0)`),
+
+.. math::
+    \omega_{z,d} = \frac{\dot\psi_d\, t_z \|t\|^2 - (h^\top t)\,(t \times h)^\top \dddot r_d}
+                        {\|t\| \left(\|t\|^2 - (h^\top t)^2\right)}
+
+(exact; :math:`\dot\psi_d` at zero tilt). It is the quantity the export's feasibility check reads
+(:mod:`cop_app.io.export.feasibility`), so a plan the planner accepts is one the export accepts.
 
 :func:`symbolic_terms` writes these as normalised terms :math:`c \le 0` (squared ratios minus one;
 the box in metres) for the compiled graph, where they are aggregated by one smooth maximum with an
@@ -34,9 +42,11 @@ from __future__ import annotations
 
 import math
 
+import casadi as ca
 import numpy as np
 
 from cop_app.config import EnvelopeLimits, Preset
+from cop_app.core.flatness import flat_state
 
 FAMILIES = ("box", "tracking_error", "speed", "acceleration", "tilt", "body_rate_xy", "yaw_rate")
 """Constraint families, in the order of the compiled ``envelope`` output (true max of each family's
@@ -142,8 +152,25 @@ def symbolic_terms(preset: Preset, Z, U, ref_pos, ref_vel, ref_acc, ref_jerk) ->
         out["body_rate_xy"] = [(w[0, :] * w[0, :] + w[1, :] * w[1, :]) / wmax2 - 1.0, b3dot2 / wmax2 - 1.0]
     if enabled(env, "yaw_rate"):
         ymax2 = _limit(env, "yaw_rate") ** 2
-        out["yaw_rate"] = [w[2, :] * w[2, :] / ymax2 - 1.0, ref_vel[3, :] * ref_vel[3, :] / ymax2 - 1.0]
+        out["yaw_rate"] = [
+            w[2, :] * w[2, :] / ymax2 - 1.0,
+            _reference_yaw_rate_sq(t_ref, t2, ref_pos, ref_vel, ref_jerk) / ymax2 - 1.0,
+        ]
     return out
+
+
+def _reference_yaw_rate_sq(t_ref, t2, ref_pos, ref_vel, ref_jerk):
+    """omega_z,d^2 of the reference attitude (module docstring), without a square root."""
+    yaw = ref_pos[3, :]
+    cos, sin = (np.cos, np.sin) if isinstance(yaw, np.ndarray) else (ca.cos, ca.sin)
+    hx, hy = cos(yaw), sin(yaw)
+    tx, ty, tz = t_ref
+    jx, jy, jz = ref_jerk[0, :], ref_jerk[1, :], ref_jerk[2, :]
+    ht = hx * tx + hy * ty  # h . t
+    tjh = -tz * hy * jx + tz * hx * jy + (tx * hy - ty * hx) * jz  # (t x h) . jerk
+    num = ref_vel[3, :] * tz * t2 - ht * tjh
+    den = t2 - ht * ht  # |t|^2 |b3 x h|^2 > 0 below 90 degrees of tilt
+    return num * num / (t2 * den * den)
 
 
 def reference_samples(curve, times: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -180,6 +207,7 @@ def measure(preset: Preset, nominal: dict, curve) -> dict[str, float]:
     b3 = thrust / np.linalg.norm(thrust, axis=0)
     j = jerk[0:3]
     b3dot = (j - b3 * np.sum(b3 * j, axis=0)) / np.linalg.norm(thrust, axis=0)
+    ref_flat = flat_state(acc[0:3].T, jerk[0:3].T, pos[3], vel[3], mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
     target = t.resolved_target()
     return {
         "box_margin_m": float(margin),
@@ -192,7 +220,7 @@ def measure(preset: Preset, nominal: dict, curve) -> dict[str, float]:
         "body_rate_xy_max_rad_s": float(
             max(np.max(np.linalg.norm(w[0:2], axis=0)), np.max(np.linalg.norm(b3dot, axis=0)))
         ),
-        "yaw_rate_max_rad_s": float(max(np.max(np.abs(w[2])), np.max(np.abs(vel[3])))),
+        "yaw_rate_max_rad_s": float(max(np.max(np.abs(w[2])), np.max(np.abs(ref_flat.omega_body[:, 2])))),
         "end_error_m": float(np.linalg.norm(r[:, -1] - target[:3])),
     }
 
