@@ -268,7 +268,9 @@ class EnvelopeLimits:
     body_rate_xy_max_rad_s: float | None = _f(
         math.pi / 2, 0.01, 100.0, "rad/s", "roll/pitch rate of flight and reference (flatness) (null: off)"
     )
-    yaw_rate_max_rad_s: float | None = _f(math.pi / 2, 0.01, 100.0, "rad/s", "yaw rate of flight and reference")
+    yaw_rate_max_rad_s: float | None = _f(
+        math.pi / 2, 0.01, 100.0, "rad/s", "body yaw rate omega_z of flight and reference (flatness) (null: off)"
+    )
 
     @property
     def active(self) -> dict[str, float | bool]:
