@@ -317,7 +317,7 @@ def test_an_internal_value_error_is_a_traceback_not_an_input_error(monkeypatch, 
     def broken(args):
         raise ValueError("an internal invariant broke")
 
-    monkeypatch.setattr(cli_module, "cmd_presets", broken)
+    monkeypatch.setattr(cli_module.housekeeping, "cmd_presets", broken)  # the parser binds it there
     with pytest.raises(ValueError, match="internal invariant"):
         cli_module.main(["presets"])
     assert "error:" not in capsys.readouterr().err

@@ -69,7 +69,7 @@ POOL_PARENT = textwrap.dedent(
     """
     import sys, time
     from cop_app import cli
-    ex = cli._executor(2)
+    ex = cli.common.process_pool(2)
     futures = [ex.submit(time.sleep, 600) for _ in range(2)]
     print("ready", flush=True)
     time.sleep(600)
