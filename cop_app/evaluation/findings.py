@@ -1,14 +1,5 @@
 r"""The paper's findings F1-F5 measured on a campaign (paper Sec. IV); the HTML page is :mod:`cop_app.evaluation.report`.
 
-Statistics pool every flight (EKF run) of every finished target per trajectory kind, as the paper's box
-plots do; NaN (a diverged flight, a failed EKF run) is counted and left out. Medians and quartiles are
-``numpy.median`` / ``numpy.percentile`` (linear interpolation).
-
-**COP: accepted only.** The kind ``cop`` pools the targets whose a_COP the posterior filter accepted
-(:attr:`cop_app.evaluation.campaign.CampaignEntry.cop_accepted`). The rejected a_COP are the kind
-:data:`COP_REJECTED` ("COP (rejected)"), reported beside with their count and drawn as hollow boxes;
-they take no part in the findings.
-
 **Uncertainty.** Every finding is a set of *claims* "measure > threshold". Each measure gets a
 :data:`CONFIDENCE` = 95 % percentile bootstrap interval over targets (``scipy.stats.bootstrap``,
 :data:`N_RESAMPLES` resamples of the targets with replacement, seed :data:`BOOTSTRAP_SEED`; a resampled
@@ -36,6 +27,9 @@ Findings (docs/DESIGN.md §8) and their claims:
 
 U_SIS is :func:`cop_app.evaluation.campaign.u_sis` (w = (1/2, 1/2, 0), ρ = 1e-4, the target's utopia and nadir);
 the U_SIS history of a run is that function applied to each evaluation's (F_Π, F_Θ, F_E2LOG).
+
+The pooled data they are measured on (kinds, levels, statistics, Fig. 3 histories, per-target rows) is
+:mod:`cop_app.evaluation.pooled`; the pooled flights and statistics are re-exported here.
 """
 
 from __future__ import annotations
@@ -46,7 +40,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cop_app import vocabulary
 from cop_app.evaluation import plots
 from cop_app.evaluation.claims import (
     Claim,
@@ -54,9 +47,24 @@ from cop_app.evaluation.claims import (
     combine_outcomes,
     make_claim,
 )
+from cop_app.evaluation.pooled import (
+    COP_REJECTED,
+    PAPER_KINDS,
+    convergence_histories,
+    kind_label,
+    nanmedian,
+    per_target_rows,
+    pooled_estimation,
+    pooled_tracking,
+    relative_changes,
+    statistics,
+    target_estimation,
+    target_tracking,
+)
 
 if TYPE_CHECKING:
     from cop_app.evaluation.campaign.results import CampaignEntry
+
 
 __all__ = [
     "CLAIMS",
@@ -67,20 +75,11 @@ __all__ = [
     "findings",
     "fmt_value",
     "kind_label",
-    "kinds_present",
-    "levels_of",
-    "pareto_points",
     "per_target_rows",
     "pooled_estimation",
     "pooled_tracking",
     "statistics",
-    "u_sis_history",
 ]
-
-PAPER_KINDS: tuple[str, ...] = tuple(vocabulary.PAPER_KINDS)
-
-COP_REJECTED = "cop_rejected"
-"""Pseudo-kind of the a_COP the posterior filter rejected (evaluated, reported beside COP)."""
 
 F3_REL_TOL = 0.05
 """F3: relative difference of two medians below which they count as not ordered."""
@@ -103,130 +102,6 @@ RULES: dict[str, str] = {
     "F5": "s(smallest level) − s(largest level) > 0, s = (max − min)/mean of the INIT, SIS, E2LOG, COP medians",
 }
 """Verdict rule of each finding; each claim is decided by its bootstrap interval (module docstring)."""
-
-
-def kind_label(kind: str) -> str:
-    """Display label of a kind, with "COP (rejected)" for :data:`COP_REJECTED`."""
-    return "COP (rejected)" if kind == COP_REJECTED else plots.kind_label(kind)
-
-
-# --------------------------------------------------------------------------------------------------
-# pooled data
-# --------------------------------------------------------------------------------------------------
-def _source(e: CampaignEntry, kind: str) -> str | None:
-    """The evaluated kind of ``e`` that contributes to ``kind`` (None: this target contributes nothing)."""
-    if kind == "cop":
-        return "cop" if "cop" in e.evaluations and e.cop_accepted else None
-    if kind == COP_REJECTED:
-        return "cop" if "cop" in e.evaluations and not e.cop_accepted else None
-    return kind if kind in e.evaluations else None
-
-
-def kinds_present(entries: Sequence[CampaignEntry]) -> list[str]:
-    kinds = plots.sort_kinds([k for e in entries for k in e.evaluations])
-    if any(_source(e, COP_REJECTED) for e in entries):
-        kinds.insert(kinds.index("cop") + 1, COP_REJECTED)
-    return kinds
-
-
-def levels_of(entries: Sequence[CampaignEntry]) -> list[float]:
-    return sorted({lv for e in entries for lv in e.levels})
-
-
-def _target_tracking(e: CampaignEntry, kind: str, level: float) -> np.ndarray | None:
-    src = _source(e, kind)
-    return None if src is None else e.tracking_errors(src, level)
-
-
-def _target_estimation(e: CampaignEntry, kind: str) -> np.ndarray | None:
-    src = _source(e, kind)
-    return None if src is None else e.estimation_std(src)
-
-
-def pooled_tracking(entries: Sequence[CampaignEntry], kind: str, level: float) -> np.ndarray:
-    """All flights' errors [m] of ``kind`` at ``level`` over the targets (NaN: diverged); ``"cop"``:
-    accepted a_COP only, :data:`COP_REJECTED`: the rejected ones."""
-    parts = [x for e in entries if (x := _target_tracking(e, kind, level)) is not None]
-    return np.concatenate(parts) if parts else np.zeros(0)
-
-
-def pooled_estimation(entries: Sequence[CampaignEntry], kind: str) -> np.ndarray:
-    """(runs over targets, 2) final relative std of (kf, km) of ``kind`` (NaN rows: failed runs);
-    ``"cop"``: accepted a_COP only, :data:`COP_REJECTED`: the rejected ones."""
-    parts = [x for e in entries if (x := _target_estimation(e, kind)) is not None]
-    return np.concatenate(parts) if parts else np.zeros((0, 2))
-
-
-def _quartiles(x) -> dict:
-    x = np.asarray(x, float).ravel()
-    ok = x[np.isfinite(x)]
-    if ok.size == 0:
-        return {"median": math.nan, "q25": math.nan, "q75": math.nan, "iqr": math.nan, "n": 0, "nan": int(x.size)}
-    q25, med, q75 = np.percentile(ok, [25, 50, 75])
-    return {
-        "median": float(med),
-        "q25": float(q25),
-        "q75": float(q75),
-        "iqr": float(q75 - q25),
-        "n": int(ok.size),
-        "nan": int(x.size - ok.size),
-    }
-
-
-def statistics(entries: Sequence[CampaignEntry]) -> dict:
-    """Pooled statistics: ``tracking[kind][level]`` and ``estimation[kind]["kf"|"km"]``, each with
-    median, q25, q75, iqr, n (finite values) and nan (diverged / failed); ``targets[kind]``: how many
-    targets contribute (``cop``: accepted a_COP, :data:`COP_REJECTED`: rejected)."""
-    kinds, levels = kinds_present(entries), levels_of(entries)
-    return {
-        "kinds": kinds,
-        "levels": levels,
-        "targets": {k: sum(_source(e, k) is not None for e in entries) for k in kinds},
-        "tracking": {k: {f"{lv:g}": _quartiles(pooled_tracking(entries, k, lv)) for lv in levels} for k in kinds},
-        "estimation": {
-            k: {p: _quartiles(pooled_estimation(entries, k)[:, j]) for j, p in enumerate(("kf", "km"))} for k in kinds
-        },
-    }
-
-
-def u_sis_history(entry: CampaignEntry, stage: str) -> np.ndarray:
-    """(n_evals,) U_SIS of each evaluation of ``stage``'s run (its F history), with the target's F^O, F^N."""
-    h = entry.stages[stage].result.history
-    F = np.column_stack([np.asarray(h[k], float) for k in ("F_Pi", "F_Theta", "F_E2LOG")])
-    with np.errstate(invalid="ignore"):
-        return np.array([entry.u_sis(row) if np.all(np.isfinite(row)) else math.nan for row in F])
-
-
-def convergence_histories(entries: Sequence[CampaignEntry]) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Input of :func:`cop_app.evaluation.plots.convergence_figure` (paper Fig. 3): for the SIS, E2LOG and COP runs,
-    per target ``{"sis": U_SIS history, "e2log": F_E2LOG history}`` (COP runs also ``"cop"``: U_COP)."""
-    out: dict[str, list[dict[str, np.ndarray]]] = {"sis": [], "e2log": [], "cop": []}
-    for e in entries:
-        for kind in out:
-            if kind not in e.stages:
-                continue
-            h = e.stages[kind].result.history
-            run = {"sis": u_sis_history(e, kind), "e2log": np.asarray(h["F_E2LOG"], float)}
-            if kind == "cop":
-                run["cop"] = np.asarray(h["U"], float)
-            out[kind].append(run)
-    return out
-
-
-def pareto_points(entries: Sequence[CampaignEntry]) -> list[dict]:
-    """Every stage of every target in normalised objectives :math:`(F - F^O) / |F^N - F^O|`
-    (utopia at 0, nadir at 1), for :func:`cop_app.evaluation.plots.pareto_figure`; a rejected a_COP is the kind
-    "COP (rejected)"."""
-    from cop_app.planning import tchebycheff as tch
-
-    pts = []
-    for e in entries:
-        span = tch.objective_ranges(e.utopia, e.nadir)
-        for kind in plots.sort_kinds(list(e.stages)):
-            F = (np.asarray(e.stages[kind].F, float) - e.utopia) / span
-            shown = kind_label(COP_REJECTED) if kind == "cop" and not e.cop_accepted else kind
-            pts.append({"label": f"target {e.index} {kind_label(kind)}", "kind": shown, "F": F})
-    return pts
 
 
 def _median_difference(
@@ -332,7 +207,7 @@ def _f2(entries, stats) -> Finding:
     parts, claims, numbers = [], [], {}
     for lv in stats["levels"]:
         key = f"{lv:g}"
-        per = {k: [_target_tracking(e, k, lv) for e in entries] for k in ("sis", "cop", "e2log", "init", COP_REJECTED)}
+        per = {k: [target_tracking(e, k, lv) for e in entries] for k in ("sis", "cop", "e2log", "init", COP_REJECTED)}
         med = {k: stats["tracking"].get(k, {}).get(key, {"median": math.nan})["median"] for k in per}
         numbers[key] = med
         c1 = make_claim(f"±{lv * 100:g} % COP − SIS", n, _median_difference(per["cop"], per["sis"]), 0.0)
@@ -366,7 +241,7 @@ def _f3(entries, stats) -> Finding:
     for j, p in enumerate(("kf", "km")):
         per = {}
         for k in (*order, COP_REJECTED):
-            per[k] = [None if (x := _target_estimation(e, k)) is None else x[:, j] for e in entries]
+            per[k] = [None if (x := target_estimation(e, k)) is None else x[:, j] for e in entries]
         med = {k: stats["estimation"].get(k, {}).get(p, {"median": math.nan})["median"] for k in per}
         numbers[p] = med
         pair_claims = []
@@ -403,7 +278,7 @@ def _f4(entries) -> Finding:
     lower_u = sum(e.u_sis(e.stages["cop"].F) < e.u_sis(e.stages["init"].F) for e in usable)
     lower_e = sum(float(e.stages["cop"].F[2]) < float(e.stages["init"].F[2]) for e in usable)
     ok = sum(e.stages["cop"].result.ok for e in usable)
-    rel = [_relative_changes(e) for e in usable]
+    rel = [relative_changes(e) for e in usable]
     du = np.array([r[0] for r, a in zip(rel, acc, strict=True) if a])
     de = np.array([r[1] for r, a in zip(rel, acc, strict=True) if a])
     dist = np.array([e.distance.get("cop", {}).get("scaled", math.nan) for e in usable], float)
@@ -412,9 +287,9 @@ def _f4(entries) -> Finding:
         f"a_COP accepted by the posterior filter for {int(acc.sum())}/{m} targets "
         f"({fmt_value(acc.mean() * 100 if m else math.nan, ' %')}); U_SIS(COP) < U_SIS(INIT) for {lower_u}/{m}, "
         f"F_E2LOG(COP) < F_E2LOG(INIT) for {lower_e}/{m} (returned points, any margin), COP run feasible for "
-        f"{ok}/{m}; accepted: median change U_SIS {fmt_value(_nanmedian(du) * 100, ' %')}, F_E2LOG "
-        f"{fmt_value(_nanmedian(de) * 100, ' %')} of |INIT|; median scaled distance ‖x_COP − x_INIT‖ "
-        f"{fmt_value(_nanmedian(dist))}; {claim.describe()}"
+        f"{ok}/{m}; accepted: median change U_SIS {fmt_value(nanmedian(du) * 100, ' %')}, F_E2LOG "
+        f"{fmt_value(nanmedian(de) * 100, ' %')} of |INIT|; median scaled distance ‖x_COP − x_INIT‖ "
+        f"{fmt_value(nanmedian(dist))}; {claim.describe()}"
     )
     if m < len(entries):
         statement += f" ({len(entries) - m} targets without a COP stage, e.g. an infeasible INIT, left out)"
@@ -425,28 +300,11 @@ def _f4(entries) -> Finding:
         "e2log_lower": int(lower_e),
         "cop_feasible": int(ok),
         "fraction_accepted": float(acc.mean()) if m else math.nan,
-        "median_u_sis_change_accepted": _nanmedian(du),
-        "median_e2log_change_accepted": _nanmedian(de),
-        "median_scaled_distance": _nanmedian(dist),
+        "median_u_sis_change_accepted": nanmedian(du),
+        "median_e2log_change_accepted": nanmedian(de),
+        "median_scaled_distance": nanmedian(dist),
     }
     return _finding("F4", statement, numbers, [claim])
-
-
-def _nanmedian(x) -> float:
-    x = np.asarray(x, float).ravel()
-    x = x[np.isfinite(x)]
-    return float(np.median(x)) if x.size else math.nan
-
-
-def _relative_changes(e: CampaignEntry, kind: str = "cop") -> tuple[float, float]:
-    """(ΔU_SIS / U_SIS(INIT), ΔF_E2LOG / |F_E2LOG(INIT)|) of ``kind``'s point against INIT (negative: better)."""
-    if kind not in e.stages or "init" not in e.stages:
-        return math.nan, math.nan
-    F0, F = np.asarray(e.stages["init"].F, float), np.asarray(e.stages[kind].F, float)
-    u0, u = e.u_sis(F0), e.u_sis(F)
-    du = (u - u0) / abs(u0) if u0 else math.nan
-    de = (F[2] - F0[2]) / abs(F0[2]) if F0[2] else math.nan
-    return float(du), float(de)
 
 
 def _spread_of(meds: Sequence[float]) -> float:
@@ -469,7 +327,7 @@ def _f5(entries, stats) -> Finding:
         )
     n = len(entries)
     lo, hi = levels[0], levels[-1]
-    per = {lv: {k: [_target_tracking(e, k, lv) for e in entries] for k in PAPER_KINDS} for lv in (lo, hi)}
+    per = {lv: {k: [target_tracking(e, k, lv) for e in entries] for k in PAPER_KINDS} for lv in (lo, hi)}
 
     def spread(lv, idx):
         return _spread_of([_median_of(per[lv][k], idx) for k in PAPER_KINDS])
@@ -494,40 +352,3 @@ def findings(entries: Sequence[CampaignEntry]) -> list[Finding]:
         ]
     stats = statistics(entries)
     return [_f1(entries), _f2(entries, stats), _f3(entries, stats), _f4(entries), _f5(entries, stats)]
-
-
-def per_target_rows(entries: Sequence[CampaignEntry]) -> list[dict]:
-    """One row per target: INIT seed, COP verdict and message, COP's change against INIT, its distance
-    from a_INIT (:func:`cop_app.evaluation.campaign.distance_from_init`), the F1 indicators, and per paper kind
-    (COP whether accepted or not) the median tracking error per level and the median final relative std."""
-    rows = []
-    for e in entries:
-        du, de = _relative_changes(e)
-        dist = e.distance.get("cop", {})
-        sis_e = e.u_sis(e.stages["init"].F) if "init" in e.stages else math.nan
-        row = {
-            "index": e.index,
-            "target": [float(v) for v in e.target[:3]],
-            "init_seed": e.init_seed,
-            "cop_accepted": bool(e.cop_accepted),
-            "cop_status": e.stages["cop"].result.status if "cop" in e.stages else None,
-            "cop_message": e.stages["cop"].result.message if "cop" in e.stages else "",
-            "cop_u_sis_change": du,
-            "cop_e2log_change": de,
-            "cop_scaled_distance": float(dist.get("scaled", math.nan)),
-            "cop_iterate": dist.get("iterate"),
-            "cop_evaluations": dist.get("evaluations"),
-            "u_sis_init": sis_e,
-            "sis_raised_e2log": bool("sis" in e.stages and e.stages["sis"].F[2] > e.stages["init"].F[2]),
-            "e2log_raised_u_sis": bool("e2log" in e.stages and e.u_sis(e.stages["e2log"].F) > sis_e),
-            "tracking_median_m": {
-                k: {f"{lv:g}": _nanmedian(e.tracking_errors(k, lv)) for lv in e.levels}
-                for k in PAPER_KINDS
-                if k in e.evaluations
-            },
-            "estimation_median_rel_std": {
-                k: [_nanmedian(e.estimation_std(k)[:, j]) for j in range(2)] for k in PAPER_KINDS if k in e.evaluations
-            },
-        }
-        rows.append(row)
-    return rows

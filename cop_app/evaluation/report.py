@@ -1,8 +1,8 @@
 r"""The campaign's self-contained HTML report (paper Sec. IV): setup, findings F1-F5 with their rules and
 intervals, the statistics tables, the per-target table and the figures (Figs. 3-5, the Pareto points).
 
-The findings and statistics it shows are :mod:`cop_app.evaluation.findings`, their verdicts
-:mod:`cop_app.evaluation.claims`.
+The findings it shows are :mod:`cop_app.evaluation.findings`, their verdicts
+:mod:`cop_app.evaluation.claims`, the statistics and figure data :mod:`cop_app.evaluation.pooled`.
 """
 
 from __future__ import annotations
@@ -22,12 +22,11 @@ from cop_app.evaluation.claims import (
     N_RESAMPLES,
     VERDICT_RULE,
 )
-from cop_app.evaluation.findings import (
+from cop_app.evaluation.findings import findings, fmt_value
+from cop_app.evaluation.pooled import (
     COP_REJECTED,
     PAPER_KINDS,
     convergence_histories,
-    findings,
-    fmt_value,
     kind_label,
     kinds_present,
     levels_of,

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from cop_app.evaluation import findings
+from cop_app.evaluation import pooled
 from cop_app.evaluation.campaign.results import CampaignEntry, CampaignResult
 from cop_app.evaluation.report import build_report
 
@@ -46,8 +46,8 @@ def results_payload(result: CampaignResult) -> dict:
         "loaded": result.loaded,
         "failures": [{"index": f.index, "target": f.target.tolist(), "message": f.message} for f in result.failures],
         "findings": [f.to_dict() for f in result.findings],
-        "statistics": findings.statistics(result.entries),
-        "per_target": findings.per_target_rows(result.entries),
+        "statistics": pooled.statistics(result.entries),
+        "per_target": pooled.per_target_rows(result.entries),
         "entries": entries,
     }
 
