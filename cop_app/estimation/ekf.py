@@ -162,9 +162,7 @@ def run_ekf(
     scale = np.concatenate([np.ones(NE - 2), pr])  # error state: physical = scale * internal
     n_samples, m = meas.t.size, meas.substeps
     z, x, P, truth, u_tilde, var_u = _internal_inputs(meas, x0_guess, P0, x_true, runs, pr, scale, options)
-    R = np.diag(np.repeat([metrics.position_noise_m, metrics.accel_noise_m_s2, metrics.gyro_noise_rad_s], 3) ** 2)
-    Qp = np.zeros((NE, NE))
-    Qp[ERR_PARAMS, ERR_PARAMS] = np.eye(2) * PARAM_RANDOM_WALK_REL**2 * m * meas.flight_dt_s
+    R, Qp = _noise_covariances(metrics, m, meas.flight_dt_s)
     step_fn, meas_fn, backend = ekf_functions(vehicle, meas.flight_dt_s, m, (float(pr[0]), float(pr[1])), compiled)
     step, measure = Mapped(step_fn, runs), Mapped(meas_fn, runs)
     out = _History(runs, n_samples)
@@ -180,6 +178,15 @@ def run_ekf(
         x, P, cross = out.record(j, x, P, cross, x_safe, P_safe, None if truth is None else truth[:, j])
 
     return out.history(meas.t, pr, scale, batched, options.iterations, backend, time.perf_counter() - start)
+
+
+def _noise_covariances(metrics: MetricOptions, substeps: int, flight_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(R (9, 9): position, accelerometer, gyroscope noise variances; Qp (14, 14): the parameters'
+    random walk over one sample interval of ``substeps`` flight steps, in the internal (scaled) units)."""
+    R = np.diag(np.repeat([metrics.position_noise_m, metrics.accel_noise_m_s2, metrics.gyro_noise_rad_s], 3) ** 2)
+    Qp = np.zeros((NE, NE))
+    Qp[ERR_PARAMS, ERR_PARAMS] = np.eye(2) * PARAM_RANDOM_WALK_REL**2 * substeps * flight_dt_s
+    return R, Qp
 
 
 def _batch_size(meas: Measurements, x0_guess, P0, x_true) -> tuple[int, bool]:

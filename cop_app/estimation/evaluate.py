@@ -10,7 +10,7 @@ import numpy as np
 from cop_app.config import EstimationOptions, MetricOptions, VehicleParams
 from cop_app.estimation.ekf import run_ekf
 from cop_app.estimation.measurements import synthesize_measurements
-from cop_app.estimation.results import EstimationResult
+from cop_app.estimation.results import EstimateHistory, EstimationResult
 
 log = logging.getLogger(__name__)
 
@@ -60,17 +60,14 @@ def evaluate_estimation(
     x_true = np.asarray(x_true, float)
     rng = np.random.default_rng(options.seed)
     s, runs = options.initial_spread, options.runs
-    guess_rel = rng.uniform(-s, s, size=(runs, 2))
+    guess_rel = rng.uniform(-s, s, size=(runs, 2))  # drawn before the noise
     meas = synthesize_measurements(t, x_true, u_true, p_true, vehicle, metrics, options, rng, runs=runs)
-    x0 = np.tile(np.concatenate([x_true[0], p_true]), (runs, 1))
-    x0[:, 13:15] = p_true * (1 + guess_rel)
+    x0 = _initial_guesses(x_true[0], p_true, guess_rel)
     hist = run_ekf(meas, x0, initial_covariance(p_true, s), vehicle, metrics, options)
     rel_std = hist.p_std[:, -1] / p_true
     rel_err = (hist.p_hat[:, -1] - p_true) / p_true
+    mean_p, mean_std = _mean_over_good_runs(hist, p_true, meas.t.size)
     ok = hist.ok
-    with np.errstate(invalid="ignore"):
-        mean_p = hist.p_hat[ok].mean(axis=0) if ok.any() else np.full((meas.t.size, 2), np.nan)
-        mean_std = (hist.p_std[ok] / p_true).mean(axis=0) if ok.any() else np.full((meas.t.size, 2), np.nan)
     status = "ok" if ok.all() else ("failed" if not ok.any() else "partial")
     return EstimationResult(
         relative_std=rel_std,
@@ -87,3 +84,20 @@ def evaluate_estimation(
         options=options,
         wall_time_s=time.perf_counter() - start,
     )
+
+
+def _initial_guesses(x0_true: np.ndarray, p_true: np.ndarray, guess_rel: np.ndarray) -> np.ndarray:
+    """(runs, 15) priors: the true initial state (13,) and the parameters ``p_true * (1 + guess_rel)``."""
+    x0 = np.tile(np.concatenate([x0_true, p_true]), (guess_rel.shape[0], 1))
+    x0[:, 13:15] = p_true * (1 + guess_rel)
+    return x0
+
+
+def _mean_over_good_runs(hist: EstimateHistory, p_true: np.ndarray, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """((K+1, 2) mean estimate of (kf, km), (K+1, 2) mean relative std) over the runs that did not fail
+    (NaN when all failed)."""
+    ok = hist.ok
+    with np.errstate(invalid="ignore"):
+        mean_p = hist.p_hat[ok].mean(axis=0) if ok.any() else np.full((n_samples, 2), np.nan)
+        mean_std = (hist.p_std[ok] / p_true).mean(axis=0) if ok.any() else np.full((n_samples, 2), np.nan)
+    return mean_p, mean_std

@@ -67,28 +67,16 @@ def synthesize_measurements(
     """
     t = np.asarray(t, float)
     x_true, u_true, p_true = np.asarray(x_true, float), np.asarray(u_true, float), np.asarray(p_true, float)
-    n = t.size - 1
-    if x_true.shape != (n + 1, NX) or u_true.shape not in ((n, NU), (n + 1, NU)) or p_true.shape != (2,):
-        raise ValueError(
-            f"expected x_true (N+1, 13), u_true (N, 4) or (N+1, 4), p_true (2,) with N = {n}; got "
-            f"{x_true.shape}, {u_true.shape}, {p_true.shape}"
-        )
-    dt = flight_step(t)
-    m = substeps_per_sample(dt, options.rate_hz)
-    k = n // m
-    if k < 1:
-        raise ValueError(f"t: the flight ({n} steps) is shorter than one estimation sample ({m} steps)")
-    idx = np.arange(k + 1) * m
-    u_at = np.vstack([u_true[: k * m], u_true[min(k * m, u_true.shape[0] - 1)]])  # (K*M+1, 4)
-    u_at = np.clip(u_at, 0.0, None)
-    thrust_acc = p_true[0] * u_at[idx].sum(axis=1) / vehicle.mass_kg
-    f_body = np.zeros((k + 1, 3))
-    f_body[:, 2] = thrust_acc
+    _check_shapes(t, x_true, u_true, p_true)
+    dt, m, idx = _sample_grid(t, options.rate_hz)
+    u_at = _applied_inputs(u_true, idx)
+    f_body = _specific_force_body(p_true, u_at[idx], vehicle.mass_kg)
     shape = () if runs is None else (runs,)
 
     def noisy(value, std):
         return value + std * rng.standard_normal(shape + value.shape)
 
+    # the noise is drawn in this order: position, accelerometer, gyroscope, rotor speeds
     return Measurements(
         t=t[idx],
         position_m=noisy(x_true[idx, 0:3], metrics.position_noise_m),
@@ -99,6 +87,41 @@ def synthesize_measurements(
         substeps=m,
         sample_index=idx,
     )
+
+
+def _check_shapes(t: np.ndarray, x_true: np.ndarray, u_true: np.ndarray, p_true: np.ndarray) -> None:
+    n = t.size - 1
+    if x_true.shape != (n + 1, NX) or u_true.shape not in ((n, NU), (n + 1, NU)) or p_true.shape != (2,):
+        raise ValueError(
+            f"expected x_true (N+1, 13), u_true (N, 4) or (N+1, 4), p_true (2,) with N = {n}; got "
+            f"{x_true.shape}, {u_true.shape}, {p_true.shape}"
+        )
+
+
+def _sample_grid(t: np.ndarray, rate_hz: float) -> tuple[float, int, np.ndarray]:
+    """(flight step dt [s], flight steps per sample M, (K+1,) flight indices of the samples 0, M, ..., K M)."""
+    n = t.size - 1
+    dt = flight_step(t)
+    m = substeps_per_sample(dt, rate_hz)
+    k = n // m
+    if k < 1:
+        raise ValueError(f"t: the flight ({n} steps) is shorter than one estimation sample ({m} steps)")
+    return dt, m, np.arange(k + 1) * m
+
+
+def _applied_inputs(u_true: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(K M + 1, 4) (rev/s)^2 input applied at each flight instant up to the last sample, clipped at 0;
+    the final instant's is ``u_true[K M]`` when given, else the last applied input."""
+    km = int(idx[-1])
+    u_at = np.vstack([u_true[:km], u_true[min(km, u_true.shape[0] - 1)]])
+    return np.clip(u_at, 0.0, None)
+
+
+def _specific_force_body(p_true: np.ndarray, u: np.ndarray, mass_kg: float) -> np.ndarray:
+    """(K+1, 3) m/s^2 body-frame specific force (0, 0, k_f sum(u) / m) of the inputs ``u`` (K+1, 4)."""
+    f_body = np.zeros((u.shape[0], 3))
+    f_body[:, 2] = p_true[0] * u.sum(axis=1) / mass_kg
+    return f_body
 
 
 def augmented_truth(meas: Measurements, x_true: np.ndarray, p_true: np.ndarray) -> np.ndarray:
