@@ -327,18 +327,27 @@ def parameter_information(W_O: Matrix, p_c, metrics: MetricOptions) -> Matrix:
     if metrics.e2log_scaling not in ("relative", "raw"):
         raise ValueError(f"metrics.e2log_scaling: {metrics.e2log_scaling!r}; expected 'relative' or 'raw'")
     if isinstance(W_O, ca.SX | ca.MX | ca.DM):
-        if W_O.shape != (NXA, NXA):
-            raise ValueError(f"W_O: expected shape ({NXA}, {NXA}), got {W_O.shape}")
-        W_pp = W_O[NX:NXA, NX:NXA]
-        if metrics.e2log_variant == "schur":
-            W_xx, W_xp = W_O[0:NX, 0:NX], W_O[0:NX, NX:NXA]
-            reg = W_xx + _schur_eps(ca.trace(W_xx)) * ca.DM.eye(NX)
-            W_pp = W_pp - ca.mtimes(W_xp.T, ca.solve(ca.densify(reg), ca.densify(W_xp)))
-        if metrics.e2log_scaling == "relative":
-            P = ca.diag(ca.vertcat(p_c[0], p_c[1]))
-            W_pp = ca.mtimes(ca.mtimes(P, W_pp), P)
-        return W_pp
-    W = np.asarray(W_O, dtype=float)
+        return _symbolic_information(W_O, p_c, metrics)
+    return _numeric_information(np.asarray(W_O, dtype=float), p_c, metrics)
+
+
+def _symbolic_information(W_O, p_c, metrics: MetricOptions):
+    """:func:`parameter_information` of a (15, 15) CasADi Gramian, as a CasADi (2, 2) expression."""
+    if W_O.shape != (NXA, NXA):
+        raise ValueError(f"W_O: expected shape ({NXA}, {NXA}), got {W_O.shape}")
+    W_pp = W_O[NX:NXA, NX:NXA]
+    if metrics.e2log_variant == "schur":
+        W_xx, W_xp = W_O[0:NX, 0:NX], W_O[0:NX, NX:NXA]
+        reg = W_xx + _schur_eps(ca.trace(W_xx)) * ca.DM.eye(NX)
+        W_pp = W_pp - ca.mtimes(W_xp.T, ca.solve(ca.densify(reg), ca.densify(W_xp)))
+    if metrics.e2log_scaling == "relative":
+        P = ca.diag(ca.vertcat(p_c[0], p_c[1]))
+        W_pp = ca.mtimes(ca.mtimes(P, W_pp), P)
+    return W_pp
+
+
+def _numeric_information(W: np.ndarray, p_c, metrics: MetricOptions) -> np.ndarray:
+    """:func:`parameter_information` of numpy Gramians (..., 15, 15): (..., 2, 2)."""
     if W.shape[-2:] != (NXA, NXA):
         raise ValueError(f"W_O: expected shape (..., {NXA}, {NXA}), got {W.shape}")
     W_pp = W[..., NX:NXA, NX:NXA]
