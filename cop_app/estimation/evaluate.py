@@ -56,29 +56,25 @@ def evaluate_estimation(
         :class:`EstimationResult` (failed runs are NaN rows with their status).
     """
     start = time.perf_counter()
-    p_true = np.asarray(p_true, float)
-    x_true = np.asarray(x_true, float)
+    p_true, x_true = np.asarray(p_true, float), np.asarray(x_true, float)
     rng = np.random.default_rng(options.seed)
     s, runs = options.initial_spread, options.runs
     guess_rel = rng.uniform(-s, s, size=(runs, 2))  # drawn before the noise
     meas = synthesize_measurements(t, x_true, u_true, p_true, vehicle, metrics, options, rng, runs=runs)
     x0 = _initial_guesses(x_true[0], p_true, guess_rel)
     hist = run_ekf(meas, x0, initial_covariance(p_true, s), vehicle, metrics, options)
-    rel_std = hist.p_std[:, -1] / p_true
-    rel_err = (hist.p_hat[:, -1] - p_true) / p_true
     mean_p, mean_std = _mean_over_good_runs(hist, p_true, meas.t.size)
     ok = hist.ok
-    status = "ok" if ok.all() else ("failed" if not ok.any() else "partial")
     return EstimationResult(
-        relative_std=rel_std,
-        relative_error=rel_err,
+        relative_std=hist.p_std[:, -1] / p_true,
+        relative_error=(hist.p_hat[:, -1] - p_true) / p_true,
         initial_relative_error=guess_rel,
         t=meas.t,
         kf_mean=mean_p[:, 0],
         km_mean=mean_p[:, 1],
         kf_rel_std_mean=mean_std[:, 0],
         km_rel_std_mean=mean_std[:, 1],
-        status=status,
+        status="ok" if ok.all() else ("failed" if not ok.any() else "partial"),
         run_status=hist.status,
         history=hist,
         options=options,

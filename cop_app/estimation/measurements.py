@@ -65,18 +65,11 @@ def synthesize_measurements(
         :class:`Measurements` with K = N // M samples after the first (a tail shorter than M is dropped).
         Negative inputs (outside any rotor's range) are clipped to 0 before the sensors see them.
     """
-    t = np.asarray(t, float)
-    x_true, u_true, p_true = np.asarray(x_true, float), np.asarray(u_true, float), np.asarray(p_true, float)
-    _check_shapes(t, x_true, u_true, p_true)
+    t, x_true, u_true, p_true = _checked_arrays(t, x_true, u_true, p_true)
     dt, m, idx = _sample_grid(t, options.rate_hz)
     u_at = _applied_inputs(u_true, idx)
     f_body = _specific_force_body(p_true, u_at[idx], vehicle.mass_kg)
-    shape = () if runs is None else (runs,)
-
-    def noisy(value, std):
-        return value + std * rng.standard_normal(shape + value.shape)
-
-    # the noise is drawn in this order: position, accelerometer, gyroscope, rotor speeds
+    noisy = _white_noise(rng, runs)  # drawn in this order: position, accelerometer, gyroscope, rotor speeds
     return Measurements(
         t=t[idx],
         position_m=noisy(x_true[idx, 0:3], metrics.position_noise_m),
@@ -89,13 +82,28 @@ def synthesize_measurements(
     )
 
 
-def _check_shapes(t: np.ndarray, x_true: np.ndarray, u_true: np.ndarray, p_true: np.ndarray) -> None:
+def _checked_arrays(t, x_true, u_true, p_true) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t, x_true, u_true, p_true) as float arrays of the shapes :func:`synthesize_measurements` takes."""
+    t = np.asarray(t, float)
+    x_true, u_true, p_true = np.asarray(x_true, float), np.asarray(u_true, float), np.asarray(p_true, float)
     n = t.size - 1
     if x_true.shape != (n + 1, NX) or u_true.shape not in ((n, NU), (n + 1, NU)) or p_true.shape != (2,):
         raise ValueError(
             f"expected x_true (N+1, 13), u_true (N, 4) or (N+1, 4), p_true (2,) with N = {n}; got "
             f"{x_true.shape}, {u_true.shape}, {p_true.shape}"
         )
+    return t, x_true, u_true, p_true
+
+
+def _white_noise(rng: np.random.Generator, runs: int | None):
+    """``noisy(value, std)``: ``value`` plus N(0, std^2) noise, one realisation per run on a leading
+    axis (none when ``runs`` is None), drawn from ``rng`` at each call."""
+    shape = () if runs is None else (runs,)
+
+    def noisy(value, std):
+        return value + std * rng.standard_normal(shape + value.shape)
+
+    return noisy
 
 
 def _sample_grid(t: np.ndarray, rate_hz: float) -> tuple[float, int, np.ndarray]:

@@ -272,6 +272,34 @@ def plan(
     pd = problem.to_dict()
     limits = _limits(problem, None)
     done, from_store = _stored_stages(store, key, pd, stages)
+    finish = _stage_recorder(done, store, key, progress)
+    if "init" not in done:
+        finish(precondition(problem, progress=progress, cancel=cancel))
+    init = done["init"]
+    z_init = init.z
+    if not init.result.ok:  # nothing to optimise from: report why, store nothing
+        nan = np.full(3, np.nan)
+        return _plan_result(problem, key, done, nan, nan, np.full((3, 3), np.nan), t0, from_store)
+
+    _single_objective_stages(pd, z_init, limits, done, finish, executor, progress, cancel)
+    payoff = np.array([done[n].F for n in SINGLE_STAGES])  # row j: F at a_j^O
+    utopia = np.diag(payoff).copy()
+    nadir = payoff.max(axis=0)
+    for name, weights in (("sis", SIS_WEIGHTS), ("cop", COP_WEIGHTS)):
+        if name in stages and name not in done:
+            goal = _utility_goal(problem, name, weights, init.F, utopia, nadir)
+            finish(run_stage(pd, name, goal, z_init, limits, progress, cancel))
+
+    result = _plan_result(problem, key, done, utopia, nadir, payoff, t0, from_store)
+    if "cop" in done:
+        result.cop_accepted = _filtered_cop(result, done, store, key).accepted
+    return result
+
+
+def _stage_recorder(
+    done: dict[str, StageResult], store, key: str, progress: Progress | None
+) -> Callable[[StageResult], StageResult]:
+    """``finish(stage)``: records a finished stage in ``done``, keeps it in ``store`` and reports it."""
 
     def finish(stage: StageResult) -> StageResult:
         done[stage.name] = stage
@@ -283,14 +311,21 @@ def plan(
             progress(stage.name, -1, stage.result.U)  # -1: stage finished
         return stage
 
-    if "init" not in done:
-        finish(precondition(problem, progress=progress, cancel=cancel))
-    init = done["init"]
-    z_init = init.z
-    if not init.result.ok:  # nothing to optimise from: report why, store nothing
-        nan = np.full(3, np.nan)
-        return _plan_result(problem, key, done, nan, nan, np.full((3, 3), np.nan), t0, from_store)
+    return finish
 
+
+def _single_objective_stages(
+    pd: dict,
+    z_init: np.ndarray,
+    limits: dict,
+    done: dict[str, StageResult],
+    finish: Callable[[StageResult], StageResult],
+    executor: Executor | None,
+    progress: Progress | None,
+    cancel: Callable[[], bool] | None,
+) -> None:
+    """The Π, Θ and E2LOG optima not yet in ``done``, from a_INIT: on ``executor`` when more than one
+    is left (finished in stage order), else here."""
     todo = [n for n in SINGLE_STAGES if n not in done]
     goals = {n: Goal("single", index=i) for i, n in enumerate(SINGLE_STAGES)}
     if executor is not None and len(todo) > 1:
@@ -301,24 +336,16 @@ def plan(
         for n in todo:
             finish(run_stage(pd, n, goals[n], z_init, limits, progress, cancel))
 
-    payoff = np.array([done[n].F for n in SINGLE_STAGES])  # row j: F at a_j^O
-    utopia = np.diag(payoff).copy()
-    nadir = payoff.max(axis=0)
-    for name, weights in (("sis", SIS_WEIGHTS), ("cop", COP_WEIGHTS)):
-        if name in stages and name not in done:
-            goal = _utility_goal(problem, name, weights, init.F, utopia, nadir)
-            finish(run_stage(pd, name, goal, z_init, limits, progress, cancel))
 
-    result = _plan_result(problem, key, done, utopia, nadir, payoff, t0, from_store)
-    if "cop" in done:
-        cop = done["cop"]
-        if not cop.filtered:
-            cop = posterior_filter(result, cop)
-            done["cop"] = cop
-            if store is not None and cop.result.status != "cancelled":
-                store.put_stage(key, "cop", cop.to_payload())
-        result.cop_accepted = cop.accepted
-    return result
+def _filtered_cop(result: PlanResult, done: dict[str, StageResult], store, key: str) -> StageResult:
+    """The COP stage after the posterior filter (applied once, then stored with its verdict)."""
+    cop = done["cop"]
+    if not cop.filtered:
+        cop = posterior_filter(result, cop)
+        done["cop"] = cop
+        if store is not None and cop.result.status != "cancelled":
+            store.put_stage(key, "cop", cop.to_payload())
+    return cop
 
 
 def _stored_stages(store, key: str, pd: dict, stages: tuple[str, ...]) -> tuple[dict[str, StageResult], list[str]]:
@@ -475,14 +502,9 @@ def pareto_point(
         problem = problem.with_changes(planning={"optimizer": method})
     norm = problem.planning.rho_normalised if normalised is None else normalised
     if store is not None and method is None and normalised is None and max_evals is None:
-        # Same problem key (which fixes the optimiser, rho normalisation and point budget), same
-        # weights and rho: the stored point answers, as a repeated plan is answered by its stages.
-        for payload in store.list_points(result.problem_key):
-            same_w = payload.get("weights") is not None and np.array_equal(np.asarray(payload["weights"]), w)
-            if same_w and payload.get("rho") == rho and payload["result"].get("status") != "cancelled":
-                stage = StageResult.from_payload(payload, point_id=payload.get("id"))
-                stage.from_store = True
-                return stage
+        stored = _stored_point(store, result.problem_key, w, rho)
+        if stored is not None:
+            return stored
     z0 = _warm_start(result, store, w, rho, norm)
     goal = Goal(
         "tchebycheff",
@@ -499,3 +521,17 @@ def pareto_point(
     if store is not None:
         stage.point_id = store.add_point(result.problem_key, stage.to_payload())
     return stage
+
+
+def _stored_point(store, problem_key: str, w: np.ndarray, rho: float) -> StageResult | None:
+    """The stored point of the same weights and ρ (not a cancelled one), marked ``from_store``.
+
+    The problem key fixes the optimiser, the ρ normalisation and the point budget, so a point with
+    the same weights and ρ answers, as a repeated plan is answered by its stages."""
+    for payload in store.list_points(problem_key):
+        same_w = payload.get("weights") is not None and np.array_equal(np.asarray(payload["weights"]), w)
+        if same_w and payload.get("rho") == rho and payload["result"].get("status") != "cancelled":
+            stage = StageResult.from_payload(payload, point_id=payload.get("id"))
+            stage.from_store = True
+            return stage
+    return None
