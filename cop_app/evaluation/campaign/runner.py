@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -79,8 +80,7 @@ def run_campaign(
         workers: local worker processes (``spawn``); 0 runs every target in this process. Ignored
             with ``scheduler`` (the cluster decides).
         scheduler: ``"tcp://HOST:PORT"`` of a Dask scheduler, or None for local processes.
-        out_dir: folder for ``report.html``, ``results.json``, ``tracking.csv``, ``estimation.csv``
-            (created).
+        out_dir: the folder (created) for ``report.html``, ``results.json``, ``tracking.csv``, ``estimation.csv``.
         store: where finished targets are kept (and found again on a rerun); None: a private store
             ``out_dir/store.sqlite``.
         progress: called with a :class:`CampaignProgress` after every event (e.g. :class:`ProgressLine`).
@@ -96,44 +96,71 @@ def run_campaign(
         CampaignError: bad ``workers``; Dask missing or its scheduler unreachable.
     """
     t0 = time.perf_counter()
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
-        raise CampaignError(f"campaign workers: expected an integer >= 0, got {workers!r}")
-    all_targets = campaign_targets(preset, targets, seed)
-    problems = target_problems(preset, all_targets, seed, per_target_init)
+    all_targets, problems = _checked_targets(preset, targets, seed, workers, per_target_init)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    own_store = store is None
-    if own_store:
-        store = ResultStore(out_dir / "store.sqlite")
-    assert store is not None
     tracker = Tracker(len(all_targets), progress)
     tracker.update("start")
-    try:
-        entries, failures = _load_and_compute(preset, problems, all_targets, store, tracker, workers, scheduler)
-        store_path = Path(store.path)
-    finally:
-        if own_store:
-            store.close()
-
-    ordered = [entries[i] for i in sorted(entries)]
-    result = CampaignResult(
-        preset=preset,
-        targets=all_targets,
-        seed=int(seed),
-        workers=int(workers),
-        scheduler=scheduler,
-        per_target_init=bool(per_target_init),
-        entries=ordered,
-        failures=sorted(failures, key=lambda f: f.index),
-        findings=findings(ordered),
-        wall_time_s=0.0,
-        paths=output_paths(out_dir, store_path),
-        status="complete" if not failures else ("partial" if ordered else "failed"),
-    )
+    with _campaign_store(store, out_dir) as kept:
+        entries, failures = _load_and_compute(preset, problems, all_targets, kept, tracker, workers, scheduler)
+    setup = _setup(preset, all_targets, seed, workers, scheduler, per_target_init)
+    result = _campaign_result(setup, entries, failures, output_paths(out_dir, Path(kept.path)))
     write_outputs(result, lambda: time.perf_counter() - t0)
     result.wall_time_s = time.perf_counter() - t0
     tracker.update("finished")
     return result
+
+
+def _checked_targets(
+    preset: Preset, targets: int, seed: int, workers: int, per_target_init: bool
+) -> tuple[np.ndarray, list[Preset]]:
+    """(the (n, 4) campaign targets, each target's problem), every argument checked before anything runs."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise CampaignError(f"campaign workers: expected an integer >= 0, got {workers!r}")
+    all_targets = campaign_targets(preset, targets, seed)
+    return all_targets, target_problems(preset, all_targets, seed, per_target_init)
+
+
+@contextlib.contextmanager
+def _campaign_store(store: ResultStore | None, out_dir: Path) -> Iterator[ResultStore]:
+    """The caller's store (left open), or a private ``out_dir/store.sqlite`` closed afterwards."""
+    if store is not None:
+        yield store
+        return
+    own = ResultStore(out_dir / "store.sqlite")
+    try:
+        yield own
+    finally:
+        own.close()
+
+
+def _setup(preset: Preset, all_targets: np.ndarray, seed, workers, scheduler, per_target_init) -> dict:
+    """The campaign's setup fields of its :class:`CampaignResult`."""
+    return {
+        "preset": preset,
+        "targets": all_targets,
+        "seed": int(seed),
+        "workers": int(workers),
+        "scheduler": scheduler,
+        "per_target_init": bool(per_target_init),
+    }
+
+
+def _campaign_result(
+    setup: dict, entries: Mapping[int, CampaignEntry], failures: list[TargetFailure], paths: dict[str, Path]
+) -> CampaignResult:
+    """The result: the entries in target order, the failures, the findings on the entries and the status
+    (complete; partial: some targets failed; failed: all did); its wall time is set by the caller."""
+    ordered = [entries[i] for i in sorted(entries)]
+    return CampaignResult(
+        **setup,
+        entries=ordered,
+        failures=sorted(failures, key=lambda f: f.index),
+        findings=findings(ordered),
+        wall_time_s=0.0,
+        paths=paths,
+        status="complete" if not failures else ("partial" if ordered else "failed"),
+    )
 
 
 def _load_and_compute(

@@ -76,39 +76,65 @@ def compute_target(
         ``wall_time_s``.
     """
     t0 = time.perf_counter()
-    channel = channel if channel is not None else _WORKER_CHANNEL
+    reporter = _Reporter(channel if channel is not None else _WORKER_CHANNEL, int(index))
     preset = preset_from_dict(preset_dict)
-    last = [0.0]
+    store = _KnownStages(known_stages) if known_stages else None
+    plan = pipeline.plan(preset, target=target, store=store, progress=reporter.stage_progress)
+    t_plan = time.perf_counter() - t0
+    reporter.send(PhaseMessage(int(index), "evaluation"))
+    t1 = time.perf_counter()
+    evaluations = _evaluate_stages(plan)
+    t_eval = time.perf_counter() - t1
+    from cop_app.core.flight import get_flight
 
-    def send(message: TaskMessage) -> None:
-        if channel is None:
+    distance = distance_from_init(get_flight(plan.preset), plan.stages)
+    return {
+        **_plan_payload(plan),
+        "evaluations": evaluations,
+        "evaluation_key": evaluation_key(preset),
+        "init_seed": int(plan.preset.planning.seed),
+        "distance": distance,
+        "plan_wall_time_s": float(t_plan),
+        "eval_wall_time_s": float(t_eval),
+        "wall_time_s": float(time.perf_counter() - t0),
+    }
+
+
+class _Reporter:
+    """A target's progress messages on ``channel`` (None: dropped); sending never raises."""
+
+    def __init__(self, channel, index: int) -> None:
+        self.channel, self.index, self.last = channel, index, 0.0
+
+    def send(self, message: TaskMessage) -> None:
+        if self.channel is None:
             return
         try:
-            channel.put(message)
+            self.channel.put(message)
         except Exception as exc:  # progress must never break the computation
             log.debug("progress message lost: %s", exc)
 
-    def progress(stage: str, evaluation_no: int, cost: float) -> None:
+    def stage_progress(self, stage: str, evaluation_no: int, cost: float) -> None:
+        """The pipeline's progress callback: every finished stage, else at most every PROGRESS_INTERVAL_S."""
         now = time.monotonic()
-        if evaluation_no < 0 or now - last[0] >= PROGRESS_INTERVAL_S:
-            last[0] = now
-            send(StageMessage(int(index), stage, int(evaluation_no), float(cost)))
+        if evaluation_no < 0 or now - self.last >= PROGRESS_INTERVAL_S:
+            self.last = now
+            self.send(StageMessage(self.index, stage, int(evaluation_no), float(cost)))
 
-    store = _KnownStages(known_stages) if known_stages else None
-    plan = pipeline.plan(preset, target=target, store=store, progress=progress)
-    t_plan = time.perf_counter() - t0
-    send(PhaseMessage(int(index), "evaluation"))
-    t1 = time.perf_counter()
+
+def _evaluate_stages(plan: pipeline.PlanResult) -> dict:
+    """kind -> Monte-Carlo tracking and EKF summary payload of each evaluated kind with a finite optimum."""
     evaluations = {}
     for kind in EVALUATED_KINDS:
         stage = plan.stages.get(kind)
         if stage is None or not np.all(np.isfinite(stage.z)):
             continue
         evaluations[kind] = evaluation.summary(plan.preset, stage.z, plan.target)
-    t_eval = time.perf_counter() - t1
-    from cop_app.core.flight import get_flight
+    return evaluations
 
-    distance = distance_from_init(get_flight(plan.preset), plan.stages)
+
+def _plan_payload(plan: pipeline.PlanResult) -> dict:
+    """The plan's part of the target payload: problem, target, stages, utopia, nadir, payoff, verdict, U_SIS."""
     return {
         "problem_key": plan.problem_key,
         "problem": plan.preset.to_dict(),
@@ -120,11 +146,4 @@ def compute_target(
         "payoff": np.asarray(plan.payoff, float),
         "cop_accepted": bool(plan.cop_accepted),
         "u_sis": {name: float(plan.u_sis(st.F)) for name, st in plan.stages.items()},
-        "evaluations": evaluations,
-        "evaluation_key": evaluation_key(preset),
-        "init_seed": int(plan.preset.planning.seed),
-        "distance": distance,
-        "plan_wall_time_s": float(t_plan),
-        "eval_wall_time_s": float(t_eval),
-        "wall_time_s": float(time.perf_counter() - t0),
     }
