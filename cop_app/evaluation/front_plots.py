@@ -105,47 +105,36 @@ def parallel_coordinates_figure(
     columns = _columns(pts, F)
     axes = [_axis(values * scale) for _, values, scale in columns]
     Y = np.column_stack([a[0] for a in axes])
-    x = list(range(len(columns)))
     feasible = np.asarray([p.feasible for p in pts])
-    e = F[:, 2]
-    order = np.argsort(np.argsort(np.where(feasible, e, np.inf)))
-    n_ok = max(int(feasible.sum()) - 1, 1)
-    draw_order = sorted(range(len(pts)), key=lambda i: (pts[i].name == selected, feasible[i]))
-    for i in draw_order:
-        p = pts[i]
-        line = _line_style(p.name == selected, bool(feasible[i]), order[i] / n_ok)
-        hover = [
-            f"{p.name}<br>{label}: {'n/a' if not math.isfinite(v * scale) else f'{v * scale:.4g}'}"
-            for (label, values, scale), v in zip(columns, [c[1][i] for c in columns], strict=True)
-        ]
-        fig.add_trace(
-            go.Scatter(
-                x=x,
-                y=Y[i],
-                mode="lines+markers",
-                line=line,
-                marker={"size": 5},
-                name=p.name if feasible[i] else f"{p.name} (infeasible)",
-                hovertext=hover,
-                hoverinfo="text",
-                showlegend=False,
-            )
-        )
+    shade = _e2log_shade(F[:, 2], feasible)
+    for i in _draw_order(pts, feasible, selected):
+        fig.add_trace(_polyline(pts[i], i, columns, Y[i], bool(feasible[i]), pts[i].name == selected, shade[i]))
     _axis_marks(fig, axes)
     if np.any(Y == NA_LEVEL):
         fig.add_annotation(x=-0.35, y=NA_LEVEL, text="n/a", showarrow=False, font={"size": 9, "color": "#888"})
+    _layout(fig, [c[0] for c in columns], f"{title} ({_summary(pts, feasible, selected)})")
+    return fig
+
+
+def _summary(pts: list[FrontPoint], feasible: np.ndarray, selected: str | None) -> str:
+    """``"12 points, 2 infeasible (grey); selected in red"`` for the title."""
     n_bad = int((~feasible).sum())
     sel = any(p.name == selected for p in pts)
-    sub = (
+    return (
         f"{len(pts)} points" + (f", {n_bad} infeasible (grey)" if n_bad else "") + ("; selected in red" if sel else "")
     )
+
+
+def _layout(fig: go.Figure, labels: list[str], title: str) -> None:
+    """One labelled x position per axis, no y axis (each axis has its own scale), a white background."""
+    x = list(range(len(labels)))
     fig.update_layout(
-        title={"text": f"{title} ({sub})", "font": {"size": 13}},
+        title={"text": title, "font": {"size": 13}},
         height=400,
         margin={"l": 40, "r": 20, "t": 60, "b": 90},
         xaxis={
             "tickvals": x,
-            "ticktext": [c[0] for c in columns],
+            "ticktext": labels,
             "tickangle": -25,
             "range": [-0.6, len(x) - 0.4],
             "showgrid": False,
@@ -153,7 +142,39 @@ def parallel_coordinates_figure(
         yaxis={"visible": False, "range": [NA_LEVEL - 0.08, 1.08]},
         plot_bgcolor="white",
     )
-    return fig
+
+
+def _draw_order(pts: list[FrontPoint], feasible: np.ndarray, selected: str | None) -> list[int]:
+    """Point indices in drawing order: infeasible first, the selected point last (on top)."""
+    return sorted(range(len(pts)), key=lambda i: (pts[i].name == selected, feasible[i]))
+
+
+def _e2log_shade(e: np.ndarray, feasible: np.ndarray) -> np.ndarray:
+    """(n,) colour position in [0, 1] of each point: its rank by F_E2LOG among the feasible points."""
+    order = np.argsort(np.argsort(np.where(feasible, e, np.inf)))
+    n_ok = max(int(feasible.sum()) - 1, 1)
+    return order / n_ok
+
+
+def _polyline(p: FrontPoint, i: int, columns, y: np.ndarray, feasible: bool, selected: bool, shade: float):
+    """Point ``p`` (row ``i`` of the ``columns``) as a line over the axes at the drawn heights ``y``,
+    with its values in the hover."""
+    line = _line_style(selected, feasible, shade)
+    hover = [
+        f"{p.name}<br>{label}: {'n/a' if not math.isfinite(v * scale) else f'{v * scale:.4g}'}"
+        for (label, values, scale), v in zip(columns, [c[1][i] for c in columns], strict=True)
+    ]
+    return go.Scatter(
+        x=list(range(len(columns))),
+        y=y,
+        mode="lines+markers",
+        line=line,
+        marker={"size": 5},
+        name=p.name if feasible else f"{p.name} (infeasible)",
+        hovertext=hover,
+        hoverinfo="text",
+        showlegend=False,
+    )
 
 
 def hypervolume_figure(history: Sequence[tuple[int, float]]) -> go.Figure:
