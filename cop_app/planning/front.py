@@ -41,6 +41,7 @@ import io
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -391,7 +392,22 @@ class FrontTable:
 
 def read_front_csv(text: str) -> FrontTable:
     """Parse :func:`write_front_csv` output; raises ValueError naming the bad line."""
-    lines = text.splitlines()
+    key, utopia, nadir, body = _front_header(text.splitlines())
+    reader = csv.DictReader(body)
+    missing = [c for c in CSV_COLUMNS if c not in (reader.fieldnames or [])]
+    if missing:
+        raise ValueError(f"front CSV: missing columns {missing}")
+    points = []
+    for n, row in enumerate(reader, start=2):
+        try:
+            points.append(_front_point(row))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ValueError(f"front CSV: bad data row {n}: {exc}") from None
+    return FrontTable(points, key, utopia, nadir)
+
+
+def _front_header(lines: list[str]) -> tuple[str, np.ndarray | None, np.ndarray | None, list[str]]:
+    """(problem key, utopia (3,), nadir (3,), the CSV lines) of a front file's ``#`` comment lines."""
     key, utopia, nadir = "", None, None
     body = []
     for line in lines:
@@ -404,44 +420,32 @@ def read_front_csv(text: str) -> FrontTable:
                 utopia, nadir = (vals, nadir) if parts[0] == "utopia" else (utopia, vals)
             continue
         body.append(line)
-    reader = csv.DictReader(body)
-    missing = [c for c in CSV_COLUMNS if c not in (reader.fieldnames or [])]
-    if missing:
-        raise ValueError(f"front CSV: missing columns {missing}")
+    return key, utopia, nadir, body
 
-    def num(s: str):
-        return None if s == "" else float(s)
 
-    points = []
-    for n, row in enumerate(reader, start=2):
-        try:
-            w = [num(row[c]) for c in ("w_Pi", "w_Theta", "w_E2LOG")]
-            ref = [num(row[c]) for c in ("ref_F_Pi", "ref_F_Theta", "ref_F_E2LOG")]
-            extra = {k: v for k, v in row.items() if k not in CSV_COLUMNS}
-            medians = {
-                k: (math.nan if v == "" else float(v)) for k, v in extra.items() if not k.startswith(ENVELOPE_PREFIX)
-            }
-            env = {
-                k[len(ENVELOPE_PREFIX) :]: float(v)
-                for k, v in extra.items()
-                if k.startswith(ENVELOPE_PREFIX) and v != ""
-            }
-            points.append(
-                FrontPoint(
-                    name=row["name"],
-                    weights=None if w[0] is None else tuple(w),
-                    rho=num(row["rho"]),
-                    F=tuple(float(row[c]) for c in ("F_Pi", "F_Theta", "F_E2LOG")),
-                    U=float(row["U"]),
-                    status=row["status"],
-                    point_id=None if row["point_id"] == "" else int(row["point_id"]),
-                    origin=row["origin"],
-                    reference=None if ref[0] is None else tuple(ref),
-                    message=row["message"],
-                    medians=medians,
-                    envelope=env,
-                )
-            )
-        except (KeyError, ValueError, TypeError) as exc:
-            raise ValueError(f"front CSV: bad data row {n}: {exc}") from None
-    return FrontTable(points, key, utopia, nadir)
+def _optional_float(s: str) -> float | None:
+    return None if s == "" else float(s)
+
+
+def _front_point(row: dict[str, str]) -> FrontPoint:
+    """One data row: the point's columns, then its evaluation medians and envelope margins (extra columns)."""
+    num = _optional_float
+    w = [num(row[c]) for c in ("w_Pi", "w_Theta", "w_E2LOG")]
+    ref = [num(row[c]) for c in ("ref_F_Pi", "ref_F_Theta", "ref_F_E2LOG")]
+    extra = {k: v for k, v in row.items() if k not in CSV_COLUMNS}
+    medians = {k: (math.nan if v == "" else float(v)) for k, v in extra.items() if not k.startswith(ENVELOPE_PREFIX)}
+    env = {k[len(ENVELOPE_PREFIX) :]: float(v) for k, v in extra.items() if k.startswith(ENVELOPE_PREFIX) and v != ""}
+    return FrontPoint(
+        name=row["name"],
+        weights=None if w[0] is None else cast("tuple[float, ...]", tuple(w)),
+        rho=num(row["rho"]),
+        F=tuple(float(row[c]) for c in ("F_Pi", "F_Theta", "F_E2LOG")),
+        U=float(row["U"]),
+        status=row["status"],
+        point_id=None if row["point_id"] == "" else int(row["point_id"]),
+        origin=row["origin"],
+        reference=None if ref[0] is None else cast("tuple[float, ...]", tuple(ref)),
+        message=row["message"],
+        medians=medians,
+        envelope=env,
+    )
