@@ -87,41 +87,49 @@ def read_polynomial_csv(text: str) -> list[tuple[float, np.ndarray]]:
         ValueError: for a different header, a short row, a non-number or a non-positive duration (naming the line).
     """
     lines = [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip()]
-    width = len(POLY_CSV_HEADER)
-    expected = [name.lower() for name in POLY_CSV_HEADER]
-    header_at = None
-    for k, (_, line) in enumerate(lines):
-        if _header_names(line)[:width] == expected:
-            header_at = k
-            break
-        if not line.lstrip().startswith("#"):
-            break
-    if header_at is None:
-        raise ExportError(
-            "polynomial CSV: the header must start with duration,x^0,...,yaw^7 (or Duration, or '# duration')"
-        )
-
-    def fields(line: str) -> list[str]:
-        parts = [f.strip() for f in line.split(",")]
-        while parts and not parts[-1]:
-            parts.pop()
-        return parts
-
+    header_at = _header_line(lines)
     pieces = []
     for number, line in lines[header_at + 1 :]:
-        if line.lstrip().startswith("#"):
-            continue
-        parts = fields(line)
-        if len(parts) < width:
-            raise ExportError(f"polynomial CSV line {number}: expected {width} fields, got {len(parts)}")
-        try:
-            values = np.array([float(f) for f in parts[:width]])
-        except ValueError:
-            raise ExportError(f"polynomial CSV line {number}: not a number in {line[:80]!r}") from None
-        if not values[0] > 0.0:
-            raise ExportError(f"polynomial CSV line {number}: duration must be > 0, got {values[0]!r}")
-        pieces.append((float(values[0]), values[1:].reshape(N_DIM, _POLY_COEFFS)))
+        if not line.lstrip().startswith("#"):
+            pieces.append(_piece(number, line))
     return pieces
+
+
+def _header_line(lines: list[tuple[int, str]]) -> int:
+    """Index in ``lines`` of the header: the first line, after ``#`` comment lines, naming the columns."""
+    width = len(POLY_CSV_HEADER)
+    expected = [name.lower() for name in POLY_CSV_HEADER]
+    for k, (_, line) in enumerate(lines):
+        if _header_names(line)[:width] == expected:
+            return k
+        if not line.lstrip().startswith("#"):
+            break
+    raise ExportError(
+        "polynomial CSV: the header must start with duration,x^0,...,yaw^7 (or Duration, or '# duration')"
+    )
+
+
+def _fields(line: str) -> list[str]:
+    """The comma-separated fields of a line, stripped, without trailing empty ones (a trailing comma)."""
+    parts = [f.strip() for f in line.split(",")]
+    while parts and not parts[-1]:
+        parts.pop()
+    return parts
+
+
+def _piece(number: int, line: str) -> tuple[float, np.ndarray]:
+    """(duration [s], coeffs (4, 8)) of data line ``number``, checked."""
+    width = len(POLY_CSV_HEADER)
+    parts = _fields(line)
+    if len(parts) < width:
+        raise ExportError(f"polynomial CSV line {number}: expected {width} fields, got {len(parts)}")
+    try:
+        values = np.array([float(f) for f in parts[:width]])
+    except ValueError:
+        raise ExportError(f"polynomial CSV line {number}: not a number in {line[:80]!r}") from None
+    if not values[0] > 0.0:
+        raise ExportError(f"polynomial CSV line {number}: duration must be > 0, got {values[0]!r}")
+    return float(values[0]), values[1:].reshape(N_DIM, _POLY_COEFFS)
 
 
 def evaluate_polynomial_csv(rows: list[tuple[float, np.ndarray]], t: ArrayLike, order: int = 0) -> np.ndarray:

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cop_app.config import MODEL_VERSION, Preset
+from cop_app.config import MODEL_VERSION, Preset, VehicleParams
 from cop_app.core.bezier import POLY_CSV_HEADER
 from cop_app.core.flight import FlightStructure, get_flight
 from cop_app.io.export.feasibility import FeasibilityReport, feasibility_of
@@ -49,7 +49,41 @@ def _metadata(
     columns: tuple[str, ...] | None,
     pieces_note: str | None,
 ) -> dict[str, Any]:
-    v = preset.vehicle
+    meta: dict[str, Any] = {
+        "format": SAMPLED_FORMAT if fmt == "csv" else "crazyswarm-piecewise-polynomial (uav_trajectories)",
+        "generator": f"COP Studio ({MODEL_VERSION})",
+        "preset": preset.name,
+        "problem_key": preset.problem_key(),
+        "vehicle": _vehicle_metadata(preset.vehicle),
+        "start": [float(x) for x in start],
+        "target": [float(x) for x in target],
+        "offset_m": [float(x) for x in traj.offset_m],
+        "timescale": traj.timescale,
+        **_curve_metadata(preset, traj, options, fmt),
+        "envelope_limits": {k: float(x) if not isinstance(x, bool) else x for k, x in preset.envelope.active.items()},
+        "measured_envelope": dict(envelope) if envelope else None,
+        "feasibility": report.to_dict(),
+    }
+    layout = preset.vehicle.layout
+    meta.update(_csv_metadata(traj, options, columns, layout) if fmt == "csv" else _poly_metadata(pieces_note))
+    return meta
+
+
+def _vehicle_metadata(v: VehicleParams) -> dict[str, Any]:
+    """The airframe the file was planned for: layout, mass, rotor constants and speed limit."""
+    return {
+        "airframe": v.airframe,
+        "layout": v.layout,
+        "mass_kg": v.mass_kg,
+        "kf_N_per_rev_s2": v.kf,
+        "km_m": v.km,
+        "rotor_speed_max_rev_s": v.rotor_speed_max_rev_s,
+    }
+
+
+def _curve_metadata(preset: Preset, traj: ExportedTrajectory, options: ExportOptions, fmt: str) -> dict[str, Any]:
+    """The exported curve: durations, pieces, degree, continuity, the yaw convention, the frame, and how
+    far the nominal flight lags the reference."""
     yaw = traj.reference[:, 3]
     yaw_text = (
         f"unwrapped (continuous as planned; spans [{np.min(yaw):.4f}, {np.max(yaw):.4f}] rad)"
@@ -57,23 +91,7 @@ def _metadata(
         else "wrapped to (-pi, pi] in yaw_d_rad (the rate and acceleration columns are the continuous curve's)"
     )
     tracking = np.linalg.norm(traj.flight_states[:, 0:3] - traj.reference[:, 0:3], axis=1)
-    meta: dict[str, Any] = {
-        "format": SAMPLED_FORMAT if fmt == "csv" else "crazyswarm-piecewise-polynomial (uav_trajectories)",
-        "generator": f"COP Studio ({MODEL_VERSION})",
-        "preset": preset.name,
-        "problem_key": preset.problem_key(),
-        "vehicle": {
-            "airframe": v.airframe,
-            "layout": v.layout,
-            "mass_kg": v.mass_kg,
-            "kf_N_per_rev_s2": v.kf,
-            "km_m": v.km,
-            "rotor_speed_max_rev_s": v.rotor_speed_max_rev_s,
-        },
-        "start": [float(x) for x in start],
-        "target": [float(x) for x in target],
-        "offset_m": [float(x) for x in traj.offset_m],
-        "timescale": traj.timescale,
+    return {
         "planned_duration_s": float(preset.trajectory.duration_s),
         "duration_s": float(traj.curve.duration_s),
         "pieces": int(traj.curve.pieces),
@@ -86,12 +104,7 @@ def _metadata(
             "the closed loop does not fly it exactly: the nominal flight lags it by up to "
             f"{float(np.max(tracking)):.4f} m (max over the samples)"
         ),
-        "envelope_limits": {k: float(x) if not isinstance(x, bool) else x for k, x in preset.envelope.active.items()},
-        "measured_envelope": dict(envelope) if envelope else None,
-        "feasibility": report.to_dict(),
     }
-    meta.update(_csv_metadata(traj, options, columns, v.layout) if fmt == "csv" else _poly_metadata(pieces_note))
-    return meta
 
 
 def _csv_metadata(
