@@ -40,6 +40,7 @@ from cop_app.evaluation.pooled import (
 __all__ = ["build_report"]
 
 if TYPE_CHECKING:
+    from cop_app.config import Preset
     from cop_app.evaluation.campaign.results import CampaignEntry, CampaignResult
 
 
@@ -51,14 +52,17 @@ def _table(header: Sequence[str], rows: Sequence[Sequence], cls: str = "") -> st
 
 
 def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
-    p = result.preset
-    pl = p.planning
+    """The setup table: the targets and seeds, the methods and their settings, how the campaign ran."""
+    return [*_target_rows(result), *_method_rows(result.preset), *_run_rows(result)]
+
+
+def _target_rows(result: CampaignResult) -> list[tuple[str, str]]:
+    p, pl = result.preset, result.preset.planning
     init_seeds = (
         "per target: init_seed(targets seed, index) (recorded per target)"
         if result.per_target_init
         else f"{pl.seed} for every target"
     )
-    precondition = getattr(pl, "precondition_method", None)
     return [
         ("preset", f"{p.name}: {p.description}"),
         (
@@ -72,6 +76,13 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
             f"targets {result.seed}, initial way-points {init_seeds}, perturbations "
             f"{p.evaluation.seed}, estimation {p.estimation.seed}",
         ),
+    ]
+
+
+def _method_rows(p: Preset) -> list[tuple[str, str]]:
+    pl = p.planning
+    precondition = getattr(pl, "precondition_method", None)
+    return [
         (
             "trajectory",
             f"T = {p.trajectory.duration_s:g} s, {p.trajectory.pieces} pieces, n_jc = {p.trajectory.n_jc}, "
@@ -94,6 +105,11 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
             "intervals",
             f"{CONFIDENCE:.0%} percentile bootstrap over targets, {N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}",
         ),
+    ]
+
+
+def _run_rows(result: CampaignResult) -> list[tuple[str, str]]:
+    return [
         (
             "executor",
             f"Dask scheduler {result.scheduler}"
