@@ -14,6 +14,7 @@ import platform
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -134,14 +135,24 @@ def _time_first_build(rep: _Report, problem) -> None:
 
 def _time_core(rep: _Report, problem, flight, z) -> float:
     """The fast core over many calls; returns the median time of one flight with all objectives (s)."""
+    # the fast core is timed over many calls (about 1 s each): on a shared VM single calls drift by
+    # tens of per cent for a few hundred ms at a time; the median and the p10-p90 band are reported
+    medians = []
+    for name, fn, target_s, repeats, note in _core_cases(problem, flight, z):
+        sp = _spread(_times(fn, repeats))
+        rep.add(name, sp["median"], target_s, note=note + _spread_note(sp), spread=sp)
+        medians.append(sp["median"])
+    return medians[0]
+
+
+def _core_cases(problem, flight, z) -> list[tuple[str, Callable[[], object], float | None, int, str]]:
+    """(name, call, target time [s] or None, repeats, note) of each timed core call, one flight first."""
     from cop_app.evaluation import monte_carlo as evaluation
 
     start, target = _ends(problem)
     s = flight.structure
-    # the fast core is timed over many calls (about 1 s each): on a shared VM single calls drift by
-    # tens of per cent for a few hundred ms at a time; the median and the p10-p90 band are reported
     fns = flight._fns
-    core = [
+    return [
         (
             "one flight with F_Pi, F_Theta, F_E2LOG and constraints",
             lambda: flight.objectives(z, start, target),
@@ -178,12 +189,6 @@ def _time_core(rep: _Report, problem, flight, z) -> float:
             "",
         ),
     ]
-    medians = []
-    for name, fn, target_s, repeats, note in core:
-        sp = _spread(_times(fn, repeats))
-        rep.add(name, sp["median"], target_s, note=note + _spread_note(sp), spread=sp)
-        medians.append(sp["median"])
-    return medians[0]
 
 
 def _time_baselines(rep: _Report, problem, flight, z, t_obj: float) -> None:
