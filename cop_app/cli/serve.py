@@ -33,12 +33,6 @@ def cmd_serve(args) -> int:
     from cop_app.app.server import serve
 
     serve(
-        preset=args.preset,
-        host=args.host,
-        port=args.port,
-        workers=args.workers,
-        store=args.store,
-        token=args.token,
-        port_auto=args.port_auto,
+        **{name: getattr(args, name) for name in ("preset", "host", "port", "workers", "store", "token", "port_auto")}
     )
     return 0
