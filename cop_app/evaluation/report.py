@@ -1,8 +1,8 @@
 r"""The campaign's self-contained HTML report (paper Sec. IV): setup, findings F1-F5 with their rules and
 intervals, the statistics tables, the per-target table and the figures (Figs. 3-5, the Pareto points).
 
-The findings and statistics it shows are :mod:`cop_app.evaluation.findings`, their verdicts
-:mod:`cop_app.evaluation.claims`.
+The findings it shows are :mod:`cop_app.evaluation.findings`, their verdicts
+:mod:`cop_app.evaluation.claims`, the statistics and figure data :mod:`cop_app.evaluation.pooled`.
 """
 
 from __future__ import annotations
@@ -22,12 +22,11 @@ from cop_app.evaluation.claims import (
     N_RESAMPLES,
     VERDICT_RULE,
 )
-from cop_app.evaluation.findings import (
+from cop_app.evaluation.findings import findings, fmt_value
+from cop_app.evaluation.pooled import (
     COP_REJECTED,
     PAPER_KINDS,
     convergence_histories,
-    findings,
-    fmt_value,
     kind_label,
     kinds_present,
     levels_of,
@@ -41,6 +40,7 @@ from cop_app.evaluation.findings import (
 __all__ = ["build_report"]
 
 if TYPE_CHECKING:
+    from cop_app.config import Preset
     from cop_app.evaluation.campaign.results import CampaignEntry, CampaignResult
 
 
@@ -52,14 +52,17 @@ def _table(header: Sequence[str], rows: Sequence[Sequence], cls: str = "") -> st
 
 
 def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
-    p = result.preset
-    pl = p.planning
+    """The setup table: the targets and seeds, the methods and their settings, how the campaign ran."""
+    return [*_target_rows(result), *_method_rows(result.preset), *_run_rows(result)]
+
+
+def _target_rows(result: CampaignResult) -> list[tuple[str, str]]:
+    p, pl = result.preset, result.preset.planning
     init_seeds = (
         "per target: init_seed(targets seed, index) (recorded per target)"
         if result.per_target_init
         else f"{pl.seed} for every target"
     )
-    precondition = getattr(pl, "precondition_method", None)
     return [
         ("preset", f"{p.name}: {p.description}"),
         (
@@ -73,6 +76,13 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
             f"targets {result.seed}, initial way-points {init_seeds}, perturbations "
             f"{p.evaluation.seed}, estimation {p.estimation.seed}",
         ),
+    ]
+
+
+def _method_rows(p: Preset) -> list[tuple[str, str]]:
+    pl = p.planning
+    precondition = getattr(pl, "precondition_method", None)
+    return [
         (
             "trajectory",
             f"T = {p.trajectory.duration_s:g} s, {p.trajectory.pieces} pieces, n_jc = {p.trajectory.n_jc}, "
@@ -95,6 +105,11 @@ def _setup_rows(result: CampaignResult) -> list[tuple[str, str]]:
             "intervals",
             f"{CONFIDENCE:.0%} percentile bootstrap over targets, {N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}",
         ),
+    ]
+
+
+def _run_rows(result: CampaignResult) -> list[tuple[str, str]]:
+    return [
         (
             "executor",
             f"Dask scheduler {result.scheduler}"
