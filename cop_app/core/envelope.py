@@ -95,7 +95,7 @@ def _limit(env: EnvelopeLimits, family: str) -> float:
 def symbolic_terms(preset: Preset, Z, U, ref_pos, ref_vel, ref_acc, ref_jerk) -> dict:
     """Normalised constraint terms (each ``<= 0`` when satisfied), by family, for enabled families.
 
-    Works on CasADi symbols (``MX``/``SX``) or NumPy arrays alike (arithmetic and ``** 0.5`` only).
+    Works on CasADi symbols (``MX``/``SX``) or NumPy arrays alike (arithmetic, ``** 0.5``, cos, sin).
 
     Args:
         Z: (>= 13, M) closed-loop states at the samples (r, v, q wxyz body->world, omega_body, ...).
@@ -103,60 +103,98 @@ def symbolic_terms(preset: Preset, Z, U, ref_pos, ref_vel, ref_acc, ref_jerk) ->
         ref_pos, ref_vel, ref_acc, ref_jerk: (4, M) reference x, y, z [m], yaw [rad] and their
             first three time derivatives at the same samples.
     Returns:
-        ``{family: [rows (1, M)]}``; the box in metres, the tilt as
+        ``{family: [rows (1, M)]}`` in :data:`FAMILIES` order; the box in metres, the tilt as
         ``(1 - cos theta) / (1 - cos theta_max) - 1``, every other term a squared ratio minus one.
     """
-    env, v, t = preset.envelope, preset.vehicle, preset.trajectory
-    g = v.gravity_m_s2
-    r, vel, q, w = Z[0:3, :], Z[3:6, :], Z[6:10, :], Z[10:13, :]
-    qw, qx, qy, qz = q[0, :], q[1, :], q[2, :], q[3, :]
+    s = _Samples(preset, Z, U, (ref_pos, ref_vel, ref_acc, ref_jerk))
+    env = preset.envelope
+    return {f: _TERMS[f](s, env) for f in FAMILIES if enabled(env, f)}
 
-    def sq(M):  # column-wise squared norm
-        return sum(M[i, :] * M[i, :] for i in range(M.shape[0]))
 
-    out = {}
-    if enabled(env, "box"):
-        rows = []
-        for i in range(3):
-            lo, hi = t.box_position_low[i], t.box_position_high[i]
-            for P in (r, ref_pos):
-                rows += [P[i, :] - hi, lo - P[i, :]]
-        out["box"] = rows
-    if enabled(env, "tracking_error"):
-        out["tracking_error"] = [sq(r - ref_pos[0:3, :]) / _limit(env, "tracking_error") ** 2 - 1.0]
-    if enabled(env, "speed"):
-        out["speed"] = [
-            sq(vel) / _limit(env, "speed") ** 2 - 1.0,
-            sq(ref_vel[0:3, :]) / _limit(env, "speed") ** 2 - 1.0,
-        ]
-    thrust_dir = [2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)]  # R e3
-    t_ref = [ref_acc[0, :], ref_acc[1, :], ref_acc[2, :] + g]  # reference thrust vector / m
-    t2 = t_ref[0] * t_ref[0] + t_ref[1] * t_ref[1] + t_ref[2] * t_ref[2]
-    if enabled(env, "acceleration"):
-        spec = v.kf * (U[0, :] + U[1, :] + U[2, :] + U[3, :]) / v.mass_kg  # specific thrust, m/s^2
-        acc = [spec * thrust_dir[0], spec * thrust_dir[1], spec * thrust_dir[2] - g]
-        a2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]
-        amax2 = _limit(env, "acceleration") ** 2
-        out["acceleration"] = [a2 / amax2 - 1.0, sq(ref_acc[0:3, :]) / amax2 - 1.0]
-    if enabled(env, "tilt"):
-        c_max = math.cos(math.radians(_limit(env, "tilt")))
-        # (1 - cos theta) / (1 - cos theta_max) - 1: monotone in theta on [0, pi]; |t| > 0 whenever
-        # the reference does not ask for free fall
-        c_ref = t_ref[2] / t2**0.5
-        out["tilt"] = [(1.0 - thrust_dir[2]) / (1.0 - c_max) - 1.0, (1.0 - c_ref) / (1.0 - c_max) - 1.0]
-    if enabled(env, "body_rate_xy"):
-        wmax2 = _limit(env, "body_rate_xy") ** 2
-        j = ref_jerk[0:3, :]
-        tj = t_ref[0] * j[0, :] + t_ref[1] * j[1, :] + t_ref[2] * j[2, :]
-        b3dot2 = (sq(j) - tj * tj / t2) / t2
-        out["body_rate_xy"] = [(w[0, :] * w[0, :] + w[1, :] * w[1, :]) / wmax2 - 1.0, b3dot2 / wmax2 - 1.0]
-    if enabled(env, "yaw_rate"):
-        ymax2 = _limit(env, "yaw_rate") ** 2
-        out["yaw_rate"] = [
-            w[2, :] * w[2, :] / ymax2 - 1.0,
-            _reference_yaw_rate_sq(t_ref, t2, ref_pos, ref_vel, ref_jerk) / ymax2 - 1.0,
-        ]
-    return out
+def _sq(M):
+    """Column-wise squared norm."""
+    return sum(M[i, :] * M[i, :] for i in range(M.shape[0]))
+
+
+class _Samples:
+    """The flight's and the reference's quantities the families share, each built once (one graph
+    node per quantity in CasADi)."""
+
+    def __init__(self, preset: Preset, Z, U, refs):
+        v = preset.vehicle
+        self.preset, self.g, self.U = preset, v.gravity_m_s2, U
+        self.r, self.vel, self.w = Z[0:3, :], Z[3:6, :], Z[10:13, :]
+        self.ref_pos, self.ref_vel, self.ref_acc, self.ref_jerk = refs
+        qw, qx, qy, qz = Z[6, :], Z[7, :], Z[8, :], Z[9, :]
+        self.thrust_dir = [2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)]  # R e3
+        acc = self.ref_acc
+        self.t_ref = [acc[0, :], acc[1, :], acc[2, :] + self.g]  # reference thrust vector / m
+        t = self.t_ref
+        self.t2 = t[0] * t[0] + t[1] * t[1] + t[2] * t[2]
+
+
+def _box_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    rows = []
+    box = s.preset.trajectory
+    for i in range(3):
+        lo, hi = box.box_position_low[i], box.box_position_high[i]
+        for P in (s.r, s.ref_pos):
+            rows += [P[i, :] - hi, lo - P[i, :]]
+    return rows
+
+
+def _tracking_error_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    return [_sq(s.r - s.ref_pos[0:3, :]) / _limit(env, "tracking_error") ** 2 - 1.0]
+
+
+def _speed_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    vmax2 = _limit(env, "speed") ** 2
+    return [_sq(s.vel) / vmax2 - 1.0, _sq(s.ref_vel[0:3, :]) / vmax2 - 1.0]
+
+
+def _acceleration_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    v, U, d = s.preset.vehicle, s.U, s.thrust_dir
+    spec = v.kf * (U[0, :] + U[1, :] + U[2, :] + U[3, :]) / v.mass_kg  # specific thrust, m/s^2
+    acc = [spec * d[0], spec * d[1], spec * d[2] - s.g]
+    a2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]
+    amax2 = _limit(env, "acceleration") ** 2
+    return [a2 / amax2 - 1.0, _sq(s.ref_acc[0:3, :]) / amax2 - 1.0]
+
+
+def _tilt_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    c_max = math.cos(math.radians(_limit(env, "tilt")))
+    # (1 - cos theta) / (1 - cos theta_max) - 1: monotone in theta on [0, pi]; |t| > 0 whenever
+    # the reference does not ask for free fall
+    c_ref = s.t_ref[2] / s.t2**0.5
+    return [(1.0 - s.thrust_dir[2]) / (1.0 - c_max) - 1.0, (1.0 - c_ref) / (1.0 - c_max) - 1.0]
+
+
+def _body_rate_xy_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    wmax2 = _limit(env, "body_rate_xy") ** 2
+    j, t, w = s.ref_jerk[0:3, :], s.t_ref, s.w
+    tj = t[0] * j[0, :] + t[1] * j[1, :] + t[2] * j[2, :]
+    b3dot2 = (_sq(j) - tj * tj / s.t2) / s.t2
+    return [(w[0, :] * w[0, :] + w[1, :] * w[1, :]) / wmax2 - 1.0, b3dot2 / wmax2 - 1.0]
+
+
+def _yaw_rate_terms(s: _Samples, env: EnvelopeLimits) -> list:
+    ymax2 = _limit(env, "yaw_rate") ** 2
+    return [
+        s.w[2, :] * s.w[2, :] / ymax2 - 1.0,
+        _reference_yaw_rate_sq(s.t_ref, s.t2, s.ref_pos, s.ref_vel, s.ref_jerk) / ymax2 - 1.0,
+    ]
+
+
+_TERMS = {
+    "box": _box_terms,
+    "tracking_error": _tracking_error_terms,
+    "speed": _speed_terms,
+    "acceleration": _acceleration_terms,
+    "tilt": _tilt_terms,
+    "body_rate_xy": _body_rate_xy_terms,
+    "yaw_rate": _yaw_rate_terms,
+}
+"""Each family's terms from the shared samples."""
 
 
 def _reference_yaw_rate_sq(t_ref, t2, ref_pos, ref_vel, ref_jerk):

@@ -159,65 +159,70 @@ def _worst(kind: str, t: np.ndarray, **series: np.ndarray) -> tuple[float, float
 
 def feasibility_of(preset: Preset, traj: ExportedTrajectory, floor_z_m: float | None = None) -> FeasibilityReport:
     """:func:`feasibility_report` of already computed samples (see there)."""
-    env, v = preset.envelope, preset.vehicle
-    t, ref, flat, X = traj.t_s, traj.reference, traj.flat, traj.flight_states
-    speed_ref = np.linalg.norm(ref[:, 4:7], axis=1)
-    speed_fl = np.linalg.norm(X[:, 7:10], axis=1)
-    acc_ref = np.linalg.norm(ref[:, 8:11], axis=1)
-    rotor = traj.rotor_speed_rev_s
-    thrust_fl = v.kf * np.sum(np.sign(rotor) * rotor**2, axis=1)
-    q = X[:, 3:7] / np.linalg.norm(X[:, 3:7], axis=1)[:, None]
-    qw, qx, qy, qz = q.T
-    Re3 = np.column_stack([2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx**2 + qy**2)])
-    acc_fl = np.linalg.norm((thrust_fl / v.mass_kg)[:, None] * Re3 - [0.0, 0.0, v.gravity_m_s2], axis=1)
-    cos_tilt_fl = Re3[:, 2]
-    tilt_fl = np.degrees(np.arccos(np.clip(cos_tilt_fl, -1.0, 1.0)))
-    tilt_ref = np.degrees(flat.tilt_rad)
     if floor_z_m is None:
         floor_z_m = preset.trajectory.box_position_low[2] + float(traj.offset_m[2])
-    thrust_max = 4.0 * v.kf * v.rotor_speed_max_rev_s**2
-    thrust_min = 4.0 * v.kf * v.rotor_speed_min_rev_s**2
-    rows = [
-        ("speed_max_m_s", "max", env.speed_max_m_s, "m/s", {"reference": speed_ref, "flight": speed_fl}),
-        ("acceleration_max_m_s2", "max", env.acceleration_max_m_s2, "m/s^2", {"reference": acc_ref, "flight": acc_fl}),
-        ("thrust_max_n", "max", thrust_max, "N", {"reference": flat.thrust_n, "flight": thrust_fl}),
-        ("thrust_min_n", "min", thrust_min, "N", {"reference": flat.thrust_n, "flight": thrust_fl}),
-        ("rotor_speed_max_rev_s", "max", v.rotor_speed_max_rev_s, "rev/s", {"flight": np.max(rotor, axis=1)}),
-        ("rotor_speed_min_rev_s", "min", v.rotor_speed_min_rev_s, "rev/s", {"flight": np.min(rotor, axis=1)}),
-        ("tilt_max_deg", "max", env.tilt_max_deg, "deg", {"reference": tilt_ref, "flight": tilt_fl}),
-        (
-            "body_rate_xy_max_rad_s",
-            "max",
-            env.body_rate_xy_max_rad_s,
-            "rad/s",
-            {
-                "reference": np.linalg.norm(flat.omega_body[:, :2], axis=1),
-                "flight": np.linalg.norm(X[:, 10:12], axis=1),
-            },
-        ),
-        (
-            "yaw_rate_max_rad_s",
-            "max",
-            env.yaw_rate_max_rad_s,
-            "rad/s",
-            {"reference": np.abs(flat.omega_body[:, 2]), "flight": np.abs(X[:, 12])},
-        ),
-        ("z_min_m", "min", floor_z_m, "m", {"reference": ref[:, 2], "flight": X[:, 2]}),
-    ]
     checks = []
-    for name, kind, limit, unit, series in rows:
-        value, t_worst, where = _worst(kind, t, **series)
+    for name, kind, limit, unit, series in _limit_rows(preset, traj, floor_z_m):
+        value, t_worst, where = _worst(kind, traj.t_s, **series)
         checks.append(LimitCheck(name, value, None if limit is None else float(limit), kind, unit, t_worst, where))
     notes = []
-    if np.any(flat.singular):
-        notes.append(f"note: the reference is in free fall (zero thrust) at {int(np.sum(flat.singular))} samples")
+    if np.any(traj.flat.singular):
+        notes.append(f"note: the reference is in free fall (zero thrust) at {int(np.sum(traj.flat.singular))} samples")
     return FeasibilityReport(
         checks=tuple(checks),
-        vehicle=v.airframe,
+        vehicle=preset.vehicle.airframe,
         timescale=traj.timescale,
         offset_m=tuple(float(x) for x in traj.offset_m),
         notes=tuple(notes),
     )
+
+
+def _flight_series(preset: Preset, traj: ExportedTrajectory) -> dict[str, np.ndarray]:
+    """The nominal flight's speed [m/s], collective thrust [N], acceleration [m/s^2] and tilt [deg]
+    per sample, from its states and rotor speeds."""
+    v, X, rotor = preset.vehicle, traj.flight_states, traj.rotor_speed_rev_s
+    thrust = v.kf * np.sum(np.sign(rotor) * rotor**2, axis=1)
+    q = X[:, 3:7] / np.linalg.norm(X[:, 3:7], axis=1)[:, None]
+    qw, qx, qy, qz = q.T
+    Re3 = np.column_stack([2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx**2 + qy**2)])
+    return {
+        "speed": np.linalg.norm(X[:, 7:10], axis=1),
+        "thrust": thrust,
+        "acceleration": np.linalg.norm((thrust / v.mass_kg)[:, None] * Re3 - [0.0, 0.0, v.gravity_m_s2], axis=1),
+        "tilt": np.degrees(np.arccos(np.clip(Re3[:, 2], -1.0, 1.0))),
+    }
+
+
+def _limit_rows(preset: Preset, traj: ExportedTrajectory, floor_z_m: float) -> list[tuple]:
+    """(name, kind, limit or None, unit, {"reference"|"flight": per-sample values}) per limit, in the
+    report's order."""
+    env, v = preset.envelope, preset.vehicle
+    ref, flat, X, rotor = traj.reference, traj.flat, traj.flight_states, traj.rotor_speed_rev_s
+    fl = _flight_series(preset, traj)
+    both = {
+        "speed": {"reference": np.linalg.norm(ref[:, 4:7], axis=1), "flight": fl["speed"]},
+        "acceleration": {"reference": np.linalg.norm(ref[:, 8:11], axis=1), "flight": fl["acceleration"]},
+        "thrust": {"reference": flat.thrust_n, "flight": fl["thrust"]},
+        "tilt": {"reference": np.degrees(flat.tilt_rad), "flight": fl["tilt"]},
+        "rate_xy": {
+            "reference": np.linalg.norm(flat.omega_body[:, :2], axis=1),
+            "flight": np.linalg.norm(X[:, 10:12], axis=1),
+        },
+        "rate_z": {"reference": np.abs(flat.omega_body[:, 2]), "flight": np.abs(X[:, 12])},
+        "z": {"reference": ref[:, 2], "flight": X[:, 2]},
+    }
+    return [
+        ("speed_max_m_s", "max", env.speed_max_m_s, "m/s", both["speed"]),
+        ("acceleration_max_m_s2", "max", env.acceleration_max_m_s2, "m/s^2", both["acceleration"]),
+        ("thrust_max_n", "max", 4.0 * v.kf * v.rotor_speed_max_rev_s**2, "N", both["thrust"]),
+        ("thrust_min_n", "min", 4.0 * v.kf * v.rotor_speed_min_rev_s**2, "N", both["thrust"]),
+        ("rotor_speed_max_rev_s", "max", v.rotor_speed_max_rev_s, "rev/s", {"flight": np.max(rotor, axis=1)}),
+        ("rotor_speed_min_rev_s", "min", v.rotor_speed_min_rev_s, "rev/s", {"flight": np.min(rotor, axis=1)}),
+        ("tilt_max_deg", "max", env.tilt_max_deg, "deg", both["tilt"]),
+        ("body_rate_xy_max_rad_s", "max", env.body_rate_xy_max_rad_s, "rad/s", both["rate_xy"]),
+        ("yaw_rate_max_rad_s", "max", env.yaw_rate_max_rad_s, "rad/s", both["rate_z"]),
+        ("z_min_m", "min", floor_z_m, "m", both["z"]),
+    ]
 
 
 def feasibility_report(
