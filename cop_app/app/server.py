@@ -241,6 +241,10 @@ def _control_panels(server: viser.ViserServer, studio: Studio) -> tuple[SceneVie
     server.gui.main_panel.set_width(panels.CONTROLS_WIDTH_PX)
     panels.install_page_scripts(server)
     scene = SceneView(server)
+    # No image-based lighting: with viser's built-in environment map every tab convolved it (three.js
+    # PMREM, then every material recompiled) about 2.5 s after opening, 2-10 s of software WebGL in
+    # the browser's one GPU process, which held up every other tab's WebGL start (BENCHMARKS.md).
+    server.scene.configure_environment_map(hdri=None)
     scene.docked_width_px = panels.CONTROLS_WIDTH_PX + panels.PLOTS_WIDTH_PX + 12
     state = studio.state
     # The scene is drawn first in every redraw: a control updated in the same redraw then proves
