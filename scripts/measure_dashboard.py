@@ -374,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from playwright.sync_api import sync_playwright
 
+    load_start = [round(v, 2) for v in os.getloadavg()]
     with contextlib.ExitStack() as stack:
         if args.store is None:
             args.store = os.path.join(stack.enter_context(tempfile.TemporaryDirectory()), "store.sqlite")
@@ -386,12 +387,16 @@ def main(argv: list[str] | None = None) -> int:
         stack.callback(context.close)
         starts = [measure_start(context, args.preset, args.store, args.workers) for _ in range(args.repeats)]
         rest = measure_in_process(context, args.preset, args.store, args.workers, args.repeats)
+    load = [round(v, 2) for v in os.getloadavg()]
     print(f"\nCOP Studio latency, preset {args.preset!r}, {args.workers} workers, {os.cpu_count()} CPUs")
+    print(f"load average at the start {load_start}, at the end {load} (1, 5, 15 min)")
     print(_row("start: HTTP answers (interpreter, imports, build)", [s["http"] for s in starts], None))
     print(_row("start: page load -> websocket up", [s["page_connected"] for s in starts], None))
     print(_row("start: page load -> interactive", [s["page_ready"] for s in starts], 3.0))
     print(_row("start: process start -> interactive page", [s["interactive"] for s in starts], 5.0))
     print(_row("second tab: page load -> points table", rest["second_tab_s"], 2.0))
+    print(_row("  the first new tab of the run", rest["second_tab_s"][:1], 2.0))
+    print(_row("  the later new tabs", rest["second_tab_s"][1:], 2.0))
     print(_row("reload: page load -> points table", rest["reload_s"], 2.0))
     print(_row("cached point: drawn (click -> status line)", rest["select_drawn_s"], 0.3))
     print(_row("cached point: box plots in the browser", rest["select_plots_s"], None))
@@ -400,7 +405,8 @@ def main(argv: list[str] | None = None) -> int:
     if rest["new_point_failures"]:
         print(f"new points that failed: {rest['new_point_failures']}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"preset": args.preset, "start": starts, **rest}, indent=1) + "\n")
+        record = {"preset": args.preset, "load_average": {"start": load_start, "end": load}, "start": starts, **rest}
+        Path(args.json).write_text(json.dumps(record, indent=1) + "\n")
     return 0
 
 
