@@ -11,7 +11,10 @@ request, with the UI responsive meanwhile.
    URL; ready when "Connecting..." is gone and the stored points are listed.
 3. *Second tab and reload*: a new tab of the running server, then a reload of it: from navigation
    start until every stored point's row is in the points table (the Pareto tab is clicked as soon
-   as the controls are there, as a user would).
+   as the controls are there, as a user would). The new tabs are opened once the jobs are idle and
+   the first page has finished its own start-up (plotly.js evaluated, two frames drawn; on two
+   cores a tab opened meanwhile shares them with it); ``--no-settle`` opens them at once. The
+   first new tab of the run is also reported on its own.
 4. *Cached point*: select a stored point in the *Trajectory* dropdown; drawn when the status line
    names it (the scene is redrawn before the status line, in one ordered websocket stream), and
    when its box plots are in the browser.
@@ -260,7 +263,18 @@ def measure_second_tab(context, app, repeats: int) -> dict:
     return {"second_tab_s": tabs, "reload_s": reloads}
 
 
-def measure_in_process(context, preset: str, store: str, workers: int, repeats: int) -> dict:
+SETTLED_JS = """() => new Promise((resolve) => {
+  const check = () => {
+    if (window.Plotly && !window.Plotly.__copStub) requestAnimationFrame(() => requestAnimationFrame(resolve));
+    else setTimeout(check, 50);
+  };
+  check();
+})"""
+"""Resolves once the page has evaluated plotly.js (its deferred loader, ``app/panels/page.py``) and
+then drawn two frames: its own start-up work is done."""
+
+
+def measure_in_process(context, preset: str, store: str, workers: int, repeats: int, settle: bool = True) -> dict:
     from cop_app.app.server import build_app
 
     app = build_app(preset, port=0, workers=workers, store=store)
@@ -275,6 +289,10 @@ def measure_in_process(context, preset: str, store: str, workers: int, repeats: 
         time.sleep(4.0)  # the deferred warm-up of the workers
         studio.jobs.wait_idle(120)
         app.scene.playing = False  # the flying quadrotor costs software WebGL most of its frames
+        t0 = time.perf_counter()
+        if settle:  # a tab opened while the first one still evaluates plotly.js shares the 2 cores with it
+            page.evaluate(SETTLED_JS)
+        out["first_page_settle_s"] = time.perf_counter() - t0 if settle else None
         out.update(measure_second_tab(context, app, repeats))
         page.bring_to_front()
         page.get_by_role("tab", name="Tracking", exact=True).click()
@@ -366,6 +384,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--chromium", help=f"the chromium executable (default: ${CHROMIUM_ENV}, else {DEFAULT_CHROMIUM})"
     )
+    parser.add_argument(
+        "--no-settle",
+        action="store_true",
+        help="open the new tabs as soon as the jobs are idle, without waiting for the first page to finish loading",
+    )
     parser.add_argument("--json", help="also write every sample (seconds) to this JSON file")
     args = parser.parse_args(argv)
     chromium = chromium_path(args.chromium)
@@ -386,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         stack.callback(context.close)
         starts = [measure_start(context, args.preset, args.store, args.workers) for _ in range(args.repeats)]
-        rest = measure_in_process(context, args.preset, args.store, args.workers, args.repeats)
+        rest = measure_in_process(context, args.preset, args.store, args.workers, args.repeats, not args.no_settle)
     load = [round(v, 2) for v in os.getloadavg()]
     print(f"\nCOP Studio latency, preset {args.preset!r}, {args.workers} workers, {os.cpu_count()} CPUs")
     print(f"load average at the start {load_start}, at the end {load} (1, 5, 15 min)")
@@ -394,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     print(_row("start: page load -> websocket up", [s["page_connected"] for s in starts], None))
     print(_row("start: page load -> interactive", [s["page_ready"] for s in starts], 3.0))
     print(_row("start: process start -> interactive page", [s["interactive"] for s in starts], 5.0))
+    settle = rest["first_page_settle_s"]
+    print(f"new tabs opened {'at once' if settle is None else f'{settle:.2f} s after the jobs were idle'}", end="")
+    print(" (--no-settle)" if settle is None else " (the first page had loaded plotly.js and drawn)")
     print(_row("second tab: page load -> points table", rest["second_tab_s"], 2.0))
     print(_row("  the first new tab of the run", rest["second_tab_s"][:1], 2.0))
     print(_row("  the later new tabs", rest["second_tab_s"][1:], 2.0))
