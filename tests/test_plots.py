@@ -233,7 +233,9 @@ def test_pareto_figure_log_and_normalised_scales() -> None:
     np.testing.assert_allclose([cop.x[0], cop.y[0]], [(1.0 - 0.5) / 7.5, (-3.0 + 4.0) / 4.5])
 
 
-@pytest.mark.parametrize("lo, hi", [(3e-4, 6e-4), (1e-5, 3e-2), (0.02, 0.05), (2.0, 2.0)])
+@pytest.mark.parametrize(
+    "lo, hi", [(3e-4, 6e-4), (1e-5, 3e-2), (0.02, 0.05), (2.0, 2.0), (1.0, 1230.0), (110.0, 180.0)]
+)
 def test_log_ticks_cover_the_data_with_readable_labels(lo, hi) -> None:
     values = np.geomspace(lo, hi, 17)
     tickvals, ticktext = plots.log_ticks(np.concatenate([values, [0.0, -1.0, np.nan]]))
@@ -245,7 +247,7 @@ def test_log_ticks_cover_the_data_with_readable_labels(lo, hi) -> None:
         if "10" in text and "×" in text:
             m, e = text.split("×10")
             return float(m) * 10.0 ** int(e.translate(sup))
-        if text.startswith("10") and len(text) > 2 and not text[2].isdigit():
+        if text.startswith("10") and len(text) > 2 and text[2] in "⁻⁰¹²³⁴⁵⁶⁷⁸⁹":  # (str.isdigit is true for ³)
             return 10.0 ** int(text[2:].translate(sup))
         return float(text)
 

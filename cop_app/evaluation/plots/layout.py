@@ -35,7 +35,7 @@ def _sci(value: float) -> str:
     if value == 0 or not np.isfinite(value):
         return f"{value:g}"
     if 1e-2 <= abs(value) < 1e3:
-        return f"{value:.2g}"
+        return f"{float(f'{value:.2g}'):g}"  # "100", "120", not "1e+02"
     exponent = int(np.floor(np.log10(abs(value))))
     mantissa = value / 10.0**exponent
     if round(mantissa, 1) >= 10:
