@@ -189,12 +189,12 @@ def filter_note(s: AppState) -> str:
 def populate_points_panel(server: viser.ViserServer, state: AppState, studio: Studio) -> Panel:
     """The computed points (w, ρ, objectives, posterior filter, envelope) as a table; delete, CSV."""
     with server.gui.add_folder("Computed points"):
+        table = server.gui.add_html("")  # first, so its rows are above the fold at 1280x800
         server.gui.add_markdown(
             "Select with **Trajectory** (top) or a click on a sphere of the 3-D Pareto inset. "
             "**✗**: rejected by the posterior filter; **⊘**: another point is better in all three objectives "
             "(hover it); **⚠**: infeasible, never exported. Hover a header for its meaning; About explains more."
         )
-        table = server.gui.add_html("")
         note = server.gui.add_markdown("")
         delete = server.gui.add_button(
             "Delete selected point", color="red", hint="Remove the selected user point from the store (stages stay)"
