@@ -12,6 +12,10 @@ Call :func:`die_with_parent` first thing in a child process (as a ``ProcessPoolE
   :data:`WATCHDOG_INTERVAL_S` and ends the child once it has been re-parented.
 
 A child ends with ``os._exit(EXIT_CODE)``: no cleanup that could block on the dead parent's pipes.
+
+An external program (the C compiler, which itself starts ``cc1``, ``as`` and ``ld``) cannot call
+:func:`die_with_parent`; :func:`run_with_parent` runs it under a small Python guard that leads its
+own process group, watches the parent the same two ways and kills the whole group when it goes.
 """
 
 from __future__ import annotations
@@ -21,11 +25,12 @@ import logging
 import multiprocessing
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
 
-__all__ = ["EXIT_CODE", "WATCHDOG_INTERVAL_S", "die_with_parent"]
+__all__ = ["EXIT_CODE", "WATCHDOG_INTERVAL_S", "die_with_parent", "run_with_parent"]
 
 log = logging.getLogger(__name__)
 
@@ -86,3 +91,56 @@ def die_with_parent(parent_pid: int | None = None, *, interval_s: float = WATCHD
     _set_death_signal(parent)
     _end_if_orphaned(parent)  # the parent may have died before the signal was armed
     threading.Thread(target=_watchdog, args=(parent, interval_s), name="cop-parent-watchdog", daemon=True).start()
+
+
+_GUARD = r"""
+import ctypes, os, signal, subprocess, sys
+parent, cmd = int(sys.argv[1]), sys.argv[2:]
+def end_group():
+    os.killpg(0, signal.SIGKILL)  # the program, its own children and this guard
+def on_signal(_signum, _frame):
+    if os.getppid() != parent:
+        end_group()
+signal.signal(signal.SIGUSR2, on_signal)
+try:
+    ctypes.CDLL(None).prctl(1, int(signal.SIGUSR2), 0, 0, 0)  # PR_SET_PDEATHSIG
+except (OSError, AttributeError):
+    pass
+if os.getppid() != parent:
+    end_group()
+child = subprocess.Popen(cmd)
+while True:
+    try:
+        sys.exit(child.wait(timeout=%(interval)r))
+    except subprocess.TimeoutExpired:
+        if os.getppid() != parent:
+            end_group()
+"""
+
+
+def run_with_parent(cmd: list[str], *, timeout_s: float, interval_s: float = 0.2) -> subprocess.CompletedProcess:
+    """Run the program ``cmd`` (output captured) so that it and every process it starts end with
+    this process, even after ``SIGKILL`` of this process, and on the timeout.
+
+    POSIX only (a process group); elsewhere a plain :func:`subprocess.run`.
+
+    Raises:
+        subprocess.CalledProcessError: the program failed (its output attached).
+        subprocess.TimeoutExpired: it ran longer than ``timeout_s`` (the group is killed).
+    """
+    if os.name != "posix":
+        return subprocess.run(cmd, check=True, capture_output=True, timeout=timeout_s)
+    guard = [sys.executable, "-c", _GUARD % {"interval": interval_s}, str(os.getpid()), *cmd]
+    proc = subprocess.Popen(guard, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except BaseException:  # the timeout, or an interrupt: nothing of the group may outlive the call
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.communicate()
+        raise
+    if proc.returncode:
+        raise subprocess.CalledProcessError(proc.returncode, cmd, out, err)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)

@@ -89,6 +89,54 @@ def test_plan_style_pool_dies_with_a_sigkilled_parent():
             proc.kill()
 
 
+PROGRAM_PARENT = textwrap.dedent(
+    """
+    import sys
+    from cop_app.lifetime import run_with_parent
+    # a program that starts its own children, as the C compiler driver starts cc1, as and ld
+    run_with_parent(["sh", "-c", "sleep 600 & sleep 600 & wait"], timeout_s=900)
+    """
+)
+
+
+def test_an_external_program_and_its_children_die_with_a_sigkilled_parent():
+    """The compiler of a first build (``core.codegen``) must not outlive a killed ``plan``: the guard,
+    the program and the program's own children all end."""
+    proc = subprocess.Popen([sys.executable, "-c", PROGRAM_PARENT], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        children = _wait_for_descendants(proc, 4)  # guard, sh, two sleeps
+        assert sum(c.cmdline() == ["sleep", "600"] for c in children) == 2
+        took = _kill_and_check_orphans(proc, children)
+        assert took < REAP_TIMEOUT_S
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_an_external_program_that_runs_too_long_is_ended_with_its_children():
+    from cop_app.lifetime import run_with_parent
+
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    t0 = time.monotonic()
+    with pytest.raises(subprocess.TimeoutExpired):
+        run_with_parent(["sh", "-c", "sleep 600 & sleep 600 & wait"], timeout_s=1.0)
+    assert time.monotonic() - t0 < 5.0
+    time.sleep(0.2)
+    left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before]
+    assert not _alive(left), [p.cmdline() for p in _alive(left)]
+    assert not [p for p in psutil.process_iter(["cmdline"]) if p.info["cmdline"] == ["sleep", "600"]]
+
+
+def test_an_external_program_that_fails_raises_with_its_output():
+    from cop_app.lifetime import run_with_parent
+
+    with pytest.raises(subprocess.CalledProcessError) as err:
+        run_with_parent(["sh", "-c", "echo done; echo 'no such file' >&2; exit 3"], timeout_s=30)
+    assert err.value.returncode == 3
+    assert err.value.stdout == b"done\n" and err.value.stderr == b"no such file\n"
+    assert run_with_parent(["sh", "-c", "echo ok"], timeout_s=30).stdout == b"ok\n"
+
+
 CAMPAIGN_PARENT = textwrap.dedent(
     """
     import multiprocessing, time

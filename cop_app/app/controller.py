@@ -48,7 +48,6 @@ log = logging.getLogger(__name__)
 
 WARM_UP_DELAY_S = 4.0
 """Workers are started this long after the server (a page load needs the CPUs first)."""
-WARM_UP_STAGGER_S = 0.5
 AUTO_DEBOUNCE_S = 1.0
 """A weight or ρ change computes a point once the slider rested this long (coalesces a drag: on two
 busy cores a drag's updates reached the server up to 0.7 s apart, and 0.6 s started four points)."""
@@ -100,14 +99,13 @@ class Studio:
     def _warm_up(self, workers: int) -> None:
         """Start the pool's processes and load the compiled flight in each (no job waits for it).
 
-        Submitted WARM_UP_STAGGER_S apart: each later one finds the earlier worker still busy
-        importing, so the pool spawns one process per warm-up.
+        Submitted together: the pool spawns a process for a job unless one sits idle, and none has
+        finished a job yet, so each warm-up gets its own process. (Staggered submissions let a
+        quick first warm-up finish in time to take the second: one process on a quiet machine.)
         """
         with self.state.lock:
             problem = self.state.problem.to_dict()
-        for i in range(workers):
-            if i:
-                time.sleep(WARM_UP_STAGGER_S)
+        for _ in range(workers):
             try:
                 self.jobs.run(
                     JobSpec(worker_fns.warmup, (problem,), label="warm-up", on_error=lambda _t: None), "warm-up"

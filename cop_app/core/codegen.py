@@ -26,6 +26,8 @@ from pathlib import Path
 import casadi as ca
 import platformdirs
 
+from cop_app.lifetime import run_with_parent
+
 __all__ = [
     "DEFAULT_CFLAGS",
     "cache_dir",
@@ -117,7 +119,7 @@ def compile_function(fn: ca.Function, key: str, directory: Path) -> Path:
         cc = os.environ.get("CC", "cc")
         out = Path(tmp) / lib.name
         cmd = [cc, *compiler_flags().split(), "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / name), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True, timeout=COMPILE_TIMEOUT_S)
+        run_with_parent(cmd, timeout_s=COMPILE_TIMEOUT_S)  # a killed build leaves no compiler running
         digest = hashlib.sha256(out.read_bytes()).hexdigest()
         os.replace(out, lib)
         side = Path(tmp) / "sha256"
