@@ -46,20 +46,24 @@ def _orphaned(parent_pid: int) -> bool:
     return os.getppid() != parent_pid
 
 
-def _end_if_orphaned(parent_pid: int) -> None:
+def _exit() -> None:
+    os._exit(EXIT_CODE)
+
+
+def _end_if_orphaned(parent_pid: int, end=_exit) -> None:
     if _orphaned(parent_pid):
-        os._exit(EXIT_CODE)
+        end()
 
 
-def _set_death_signal(parent_pid: int) -> bool:
-    """Arm ``PR_SET_PDEATHSIG`` (Linux, main thread only); True if armed."""
+def _set_death_signal(parent_pid: int, end=_exit) -> bool:
+    """Arm ``PR_SET_PDEATHSIG`` (Linux, main thread only) to call ``end`` once orphaned; True if armed."""
     if not sys.platform.startswith("linux") or _DEATH_SIGNAL is None:
         return False
     if threading.current_thread() is not threading.main_thread():
         return False
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        signal.signal(_DEATH_SIGNAL, lambda _signum, _frame: _end_if_orphaned(parent_pid))
+        signal.signal(_DEATH_SIGNAL, lambda _signum, _frame: _end_if_orphaned(parent_pid, end))
         if libc.prctl(_PR_SET_PDEATHSIG, int(_DEATH_SIGNAL), 0, 0, 0) != 0:
             log.debug("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
             return False
@@ -93,31 +97,6 @@ def die_with_parent(parent_pid: int | None = None, *, interval_s: float = WATCHD
     threading.Thread(target=_watchdog, args=(parent, interval_s), name="cop-parent-watchdog", daemon=True).start()
 
 
-_GUARD = r"""
-import ctypes, os, signal, subprocess, sys
-parent, cmd = int(sys.argv[1]), sys.argv[2:]
-def end_group():
-    os.killpg(0, signal.SIGKILL)  # the program, its own children and this guard
-def on_signal(_signum, _frame):
-    if os.getppid() != parent:
-        end_group()
-signal.signal(signal.SIGUSR2, on_signal)
-try:
-    ctypes.CDLL(None).prctl(1, int(signal.SIGUSR2), 0, 0, 0)  # PR_SET_PDEATHSIG
-except (OSError, AttributeError):
-    pass
-if os.getppid() != parent:
-    end_group()
-child = subprocess.Popen(cmd)
-while True:
-    try:
-        sys.exit(child.wait(timeout=%(interval)r))
-    except subprocess.TimeoutExpired:
-        if os.getppid() != parent:
-            end_group()
-"""
-
-
 def run_with_parent(cmd: list[str], *, timeout_s: float, interval_s: float = 0.2) -> subprocess.CompletedProcess:
     """Run the program ``cmd`` (output captured) so that it and every process it starts end with
     this process, even after ``SIGKILL`` of this process, and on the timeout.
@@ -130,7 +109,7 @@ def run_with_parent(cmd: list[str], *, timeout_s: float, interval_s: float = 0.2
     """
     if os.name != "posix":
         return subprocess.run(cmd, check=True, capture_output=True, timeout=timeout_s)
-    guard = [sys.executable, "-c", _GUARD % {"interval": interval_s}, str(os.getpid()), *cmd]
+    guard = [sys.executable, "-m", "cop_app.lifetime", str(os.getpid()), str(interval_s), *cmd]
     proc = subprocess.Popen(guard, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=timeout_s)
@@ -144,3 +123,24 @@ def run_with_parent(cmd: list[str], *, timeout_s: float, interval_s: float = 0.2
     if proc.returncode:
         raise subprocess.CalledProcessError(proc.returncode, cmd, out, err)
     return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def _guard(parent_pid: int, interval_s: float, cmd: list[str]) -> int:
+    """The guard of :func:`run_with_parent` (its own process group): runs ``cmd`` and kills the group
+    (the program, its children, the guard) once the parent is gone; returns the program's status."""
+
+    def end_group() -> None:
+        os.killpg(0, signal.SIGKILL)
+
+    _set_death_signal(parent_pid, end_group)
+    _end_if_orphaned(parent_pid, end_group)
+    child = subprocess.Popen(cmd)
+    while True:
+        try:
+            return child.wait(timeout=interval_s)
+        except subprocess.TimeoutExpired:
+            _end_if_orphaned(parent_pid, end_group)
+
+
+if __name__ == "__main__":  # python -m cop_app.lifetime PARENT_PID INTERVAL_S PROGRAM [ARGS...]
+    sys.exit(_guard(int(sys.argv[1]), float(sys.argv[2]), sys.argv[3:]))
