@@ -270,3 +270,27 @@ def test_an_error_in_an_optimiser_callback_surfaces_instead_of_a_status(demo, mo
     monkeypatch.setattr(flight, "evaluate_with_jacobian", broken)
     with pytest.raises(ValueError, match="a defect in a callback"):
         optimize(flight, Goal("single", index=0), z0, start, target, max_evals=20)
+
+
+def test_a_singular_reference_attitude_violates_the_yaw_rate_limit():
+    """Thrust along the heading (90 degrees of tilt towards yaw): the flatness body yaw rate is
+    undefined; measure() reports it as unbounded, never as a NaN that passes the limit."""
+
+    class Curve:
+        def __init__(self, derivs):
+            self.derivs = derivs
+
+        def evaluate(self, t, order):
+            return self.derivs[order]
+
+    preset = load_preset("demo")
+    M = 3
+    pos, vel, acc, jerk = (np.zeros((M, 4)) for _ in range(4))
+    g = preset.vehicle.gravity_m_s2
+    acc[1, :3] = [g, 0.0, -g]  # at t_1 the thrust points along the heading x (yaw 0)
+    vel[:, 3] = 0.1
+    Z, U = np.zeros((16, M)), np.full((4, M), 5e3)
+    Z[6] = 1.0
+    m = envelope.measure(preset, {"Z": Z, "U": U, "t": np.arange(M) * 0.1}, Curve([pos, vel, acc, jerk]))
+    assert m["yaw_rate_max_rad_s"] == math.inf
+    assert any(v.startswith("yaw_rate_max_rad_s") for v in envelope.violations(preset, m))

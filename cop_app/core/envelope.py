@@ -246,6 +246,9 @@ def measure(preset: Preset, nominal: dict, curve) -> dict[str, float]:
     j = jerk[0:3]
     b3dot = (j - b3 * np.sum(b3 * j, axis=0)) / np.linalg.norm(thrust, axis=0)
     ref_flat = flat_state(acc[0:3].T, jerk[0:3].T, pos[3], vel[3], mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
+    # a singular attitude (thrust along the heading, or free fall) counts as an unbounded rate, not as
+    # NaN, which every comparison with the limit would pass
+    ref_yaw_rate = np.where(ref_flat.singular, np.inf, ref_flat.omega_body[:, 2])
     target = t.resolved_target()
     return {
         "box_margin_m": float(margin),
@@ -258,7 +261,7 @@ def measure(preset: Preset, nominal: dict, curve) -> dict[str, float]:
         "body_rate_xy_max_rad_s": float(
             max(np.max(np.linalg.norm(w[0:2], axis=0)), np.max(np.linalg.norm(b3dot, axis=0)))
         ),
-        "yaw_rate_max_rad_s": float(max(np.max(np.abs(w[2])), np.max(np.abs(ref_flat.omega_body[:, 2])))),
+        "yaw_rate_max_rad_s": float(max(np.max(np.abs(w[2])), np.max(np.abs(ref_yaw_rate)))),
         "end_error_m": float(np.linalg.norm(r[:, -1] - target[:3])),
     }
 
